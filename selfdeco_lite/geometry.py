@@ -32,6 +32,8 @@ __all__ = [
     "crop_intrinsics",
     "validate_intrinsics",
     "lidar_to_sparse_depth",
+    "zbuffer_scatter",
+    "resize_sparse_depth",
     "accumulate_sweeps",
     "sample_sparse",
 ]
@@ -369,8 +371,24 @@ def lidar_to_sparse_depth(
     uvw = cam @ np.asarray(K, dtype=np.float64).T
     u = np.floor(uvw[:, 0] / z + 0.5).astype(np.int64)
     v = np.floor(uvw[:, 1] / z + 0.5).astype(np.int64)
+    return zbuffer_scatter(u, v, z, (h, w))
+
+
+def zbuffer_scatter(u: np.ndarray, v: np.ndarray, z: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """Scatter depths onto integer pixels, keeping the nearest where several land on one pixel.
+
+    Args:
+        u, v: (N,) integer pixel columns and rows (any out of the image are dropped).
+        z: (N,) depths in metres (> 0).
+        image_size: ``(H, W)``.
+
+    Returns:
+        (H, W) float32 depth, 0 where nothing landed.
+    """
+    h, w = image_size
+    u, v, z = np.asarray(u), np.asarray(v), np.asarray(z)
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    flat, z = v[inside] * w + u[inside], z[inside]
+    flat, z = v[inside].astype(np.int64) * w + u[inside], z[inside]
     order = np.lexsort((z, flat))  # by pixel, then nearest first
     flat, z = flat[order], z[order]
     first = np.ones(flat.shape, dtype=bool)
@@ -378,6 +396,33 @@ def lidar_to_sparse_depth(
     depth = np.zeros(h * w, dtype=np.float32)
     depth[flat[first]] = z[first]
     return depth.reshape(h, w)
+
+
+def resize_sparse_depth(sparse: np.ndarray, new_size: tuple[int, int]) -> np.ndarray:
+    """Resize a sparse depth map without mixing depths: every measurement moves to its new pixel.
+
+    A measured pixel ``(u, v)`` goes to ``(floor(s_x (u + 0.5)), floor(s_y (v + 0.5)))`` -- the pixel of
+    the new grid that contains its centre, the same geometry as :func:`resize_intrinsics` -- and where
+    several land on one pixel the nearest is kept. No interpolation, so no depth is ever averaged
+    across an edge, and when downscaling almost no measurement is lost.
+
+    Args:
+        sparse: (H, W) depth in metres, 0 = none.
+        new_size: ``(H', W')``.
+
+    Returns:
+        (H', W') float32.
+    """
+    s = np.asarray(sparse)
+    if s.ndim != 2:
+        raise ValueError(f"sparse: expected an (H, W) depth map, got shape {s.shape}")
+    h2, w2 = (int(x) for x in new_size)
+    if h2 <= 0 or w2 <= 0:
+        raise ValueError(f"new_size: expected positive (H, W), got {new_size}")
+    v, u = np.nonzero(s > 0)
+    sx, sy = w2 / s.shape[1], h2 / s.shape[0]
+    return zbuffer_scatter(np.floor((u + 0.5) * sx).astype(np.int64), np.floor((v + 0.5) * sy).astype(np.int64),
+                           s[v, u], (h2, w2))
 
 
 def accumulate_sweeps(sweeps: Sequence[np.ndarray], T_ref_sweeps: Sequence[np.ndarray]) -> np.ndarray:

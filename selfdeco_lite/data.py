@@ -1,0 +1,242 @@
+"""Training data: a dataset over sequence folders yielding target, sources, sparse depth, K and poses.
+
+One sample is frame ``t`` of a sequence with its source frames ``t + o`` for each offset ``o``
+(default ``(-1, +1)``), the relative poses ``T_s_t`` (target -> source) from the PnP cache (or from
+``poses.txt`` when ``pose="gt"``) with their validity, ``K`` for the returned image size, and the
+sparse depth of the target. ``gt`` is only returned when ``with_gt=True`` (evaluation): training never
+reads ``gt/``.
+
+Geometry is kept exact under every transform (docs/conventions.md):
+
+* **resize** to ``size``: RGB by area/bilinear interpolation, ``K`` by :func:`resize_intrinsics`,
+  sparse depth by :func:`resize_sparse_depth` (points move, depths never mix across edges);
+* **crop** (``crop=(W, H)``, random when augmenting, centred otherwise): ``c_x, c_y`` shift;
+* **horizontal flip** (augmentation): ``u' = W - 1 - u`` so ``c_x' = W - 1 - c_x``, and every pose is
+  conjugated by ``F = diag(-1, 1, 1, 1)``: ``T_s_t' = F T_s_t F`` (the flipped camera sees the
+  mirrored world, and mirrored points move with the mirrored motion);
+* **colour jitter** (augmentation): the same random brightness / contrast / saturation / hue for the
+  target and its sources, applied to ``rgb_aug`` (the network input) only; the losses compare the
+  un-augmented ``rgb`` and ``sources`` (as Monodepth2 does).
+
+Randomness: each sample's augmentation comes from ``numpy.random.default_rng((seed, epoch, index))``,
+so it is the same whatever the number of workers or the order of loading; call :meth:`set_epoch`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence as Seq
+
+import cv2
+import numpy as np
+import torch
+
+from . import io
+from .geometry import crop_intrinsics, relative_pose, resize_intrinsics, resize_sparse_depth
+
+__all__ = ["AugmentConfig", "SequenceDataset", "flip_pose", "collate"]
+
+PoseReader = Callable[[io.Sequence, Seq[int]], tuple[np.ndarray, np.ndarray]]
+"""``(sequence, offsets) -> (T_s_t (N, S, 4, 4), valid (N, S))`` for every frame of a sequence."""
+
+
+@dataclass
+class AugmentConfig:
+    """Training-time augmentation. ``brightness=0.2`` draws a factor in [0.8, 1.2], etc."""
+
+    flip: bool = True
+    crop: bool = True
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.05
+
+
+def flip_pose(T: np.ndarray) -> np.ndarray:
+    """Pose(s) (..., 4, 4) after mirroring both cameras horizontally: ``F T F``, ``F = diag(-1,1,1,1)``."""
+    F = np.diag([-1.0, 1.0, 1.0, 1.0])
+    return F @ T @ F
+
+
+def gt_pose_reader(seq: io.Sequence, offsets: Seq[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Relative poses from ``poses.txt`` (the ablation "what if poses were perfect")."""
+    if seq.poses is None:
+        raise ValueError(f"{seq.root}: pose='gt' needs poses.txt, which this sequence folder lacks")
+    P = torch.from_numpy(seq.poses)
+    n = len(seq)
+    T = np.full((n, len(offsets), 4, 4), np.nan)
+    valid = np.zeros((n, len(offsets)), dtype=bool)
+    for j, o in enumerate(offsets):
+        t = np.arange(max(0, -o), min(n, n - o))
+        T[t, j] = relative_pose(P[t + o], P[t]).numpy()
+        valid[t, j] = True
+    return T, valid
+
+
+def _resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    interp = cv2.INTER_AREA if w < rgb.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(rgb, (w, h), interpolation=interp)
+
+
+def _resize_gt(gt: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    return cv2.resize(gt, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+class SequenceDataset(torch.utils.data.Dataset):
+    """Samples (target, sources, sparse, K, poses) from one or more sequence folders.
+
+    Args:
+        roots: a data folder (every sequence folder under it is used) or a list of sequence folders.
+        offsets: source frame offsets; a target is used only if all its sources exist.
+        size: ``(W, H)`` to resize to (``None``: stored size).
+        crop: ``(W, H)`` crop after resizing (``None``: no crop). Random with augmentation, else centred.
+        pose: ``"pnp"`` (the cached PnP poses of ``python -m selfdeco_lite poses``), ``"gt"``
+            (``poses.txt``) or a :data:`PoseReader`.
+        pnp_method: which PnP cache to read (``"xfeat"``, ...).
+        augment: an :class:`AugmentConfig` or ``None`` (no augmentation: evaluation).
+        with_gt: also return ``gt`` (evaluation only).
+        seed: augmentation seed.
+
+    Each item is a dict: ``rgb`` (3,H,W) float [0,1] target, ``rgb_aug`` (3,H,W) network input,
+    ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres, ``K`` (3,3), ``T_s_t`` (S,4,4), ``pose_valid``
+    (S,) bool, ``index``, and ``gt`` (1,H,W) when asked.
+    """
+
+    def __init__(self, roots: str | Path | Seq[str | Path], offsets: Seq[int] = (-1, 1),
+                 size: tuple[int, int] | None = None, crop: tuple[int, int] | None = None,
+                 pose: str | PoseReader = "pnp", pnp_method: str = "xfeat",
+                 augment: AugmentConfig | None = None, with_gt: bool = False, seed: int = 0):
+        if isinstance(roots, (str, Path)):
+            roots = io.find_sequences(roots)
+            if not roots:
+                raise FileNotFoundError("no sequence folders (intrinsics.txt + rgb/) found under the data folder")
+        if not offsets or 0 in offsets:
+            raise ValueError(f"offsets: expected non-zero frame offsets such as (-1, 1), got {tuple(offsets)}")
+        self.offsets = tuple(int(o) for o in offsets)
+        self.size, self.crop, self.augment, self.with_gt, self.seed = size, crop, augment, with_gt, seed
+        self.epoch = 0
+        if pose == "gt":
+            reader: PoseReader = gt_pose_reader
+        elif pose == "pnp":
+            reader = _pnp_reader(pnp_method)
+        elif callable(pose):
+            reader = pose
+        else:
+            raise ValueError(f"pose: expected 'pnp', 'gt' or a callable, got {pose!r}")
+        self.sequences = [io.read_sequence(r) for r in roots]
+        self.items: list[tuple[int, int]] = []
+        self.poses: list[tuple[np.ndarray, np.ndarray]] = []
+        for k, seq in enumerate(self.sequences):
+            if with_gt and not seq.has_gt:
+                raise ValueError(f"{seq.root}: with_gt=True but the sequence has no gt/ folder")
+            self.poses.append(reader(seq, self.offsets))
+            n = len(seq)
+            self.items += [(k, t) for t in range(n) if all(0 <= t + o < n for o in self.offsets)]
+        if not self.items:
+            raise ValueError(f"no frame has all its sources {self.offsets}: sequences are too short")
+        if crop is not None:
+            w, h = size or self.sequences[0].image_size[::-1]
+            if crop[0] > w or crop[1] > h:
+                raise ValueError(f"crop {crop} is larger than the image {(w, h)}")
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation draw (call once per epoch)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _geometry(self, seq: io.Sequence, rng: np.random.Generator | None):
+        """Resize factors, crop window and flip decided once per sample."""
+        h0, w0 = seq.image_size
+        w, h = self.size or (w0, h0)
+        K = resize_intrinsics(seq.K, (h0, w0), (h, w))
+        top = left = 0
+        if self.crop is not None:
+            cw, ch = self.crop
+            if rng is not None and self.augment.crop:
+                top, left = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+            else:
+                top, left = (h - ch) // 2, (w - cw) // 2
+            K = crop_intrinsics(K, top, left)
+        flip = bool(rng is not None and self.augment.flip and rng.random() < 0.5)
+        return (w, h), (top, left), flip, K
+
+    def _image(self, img: np.ndarray, geo, kind: str) -> np.ndarray:
+        size, (top, left), flip, _ = geo
+        if kind == "rgb":
+            img = _resize_rgb(img, size) if img.shape[1::-1] != tuple(size) else img
+        elif kind == "sparse":
+            img = resize_sparse_depth(img, size[::-1]) if img.shape[::-1] != tuple(size) else img
+        else:
+            img = _resize_gt(img, size) if img.shape[::-1] != tuple(size) else img
+        if self.crop is not None:
+            img = img[top:top + self.crop[1], left:left + self.crop[0]]
+        return np.ascontiguousarray(img[:, ::-1] if flip else img)
+
+    def __getitem__(self, index: int) -> dict:
+        k, t = self.items[index]
+        seq = self.sequences[k]
+        rng = np.random.default_rng((self.seed, self.epoch, index)) if self.augment is not None else None
+        geo = self._geometry(seq, rng)
+        (w, h), _, flip, K = geo
+        frame = seq.frame(t)
+        rgb = self._image(frame.rgb, geo, "rgb")
+        sources = [self._image(seq.frame(t + o).rgb, geo, "rgb") for o in self.offsets]
+        T_all, valid_all = self.poses[k]
+        T = T_all[t].copy()
+        valid = valid_all[t].copy()
+        if flip:
+            out_w = self.crop[0] if self.crop is not None else w
+            K = K.copy()
+            K[0, 2] = out_w - 1 - K[0, 2]
+            K[0, 1] = -K[0, 1]
+            T = flip_pose(T)
+        T = np.where(valid[:, None, None], T, np.eye(4))  # invalid poses are flagged, never used
+        to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float() / 255.0  # noqa: E731
+        rgb_t = to_t(rgb)
+        item = {
+            "rgb": rgb_t,
+            "rgb_aug": self._jitter(rgb_t, rng) if rng is not None else rgb_t,
+            "sources": torch.stack([to_t(s) for s in sources]),
+            "sparse": torch.from_numpy(self._image(frame.sparse, geo, "sparse"))[None].float(),
+            "K": torch.from_numpy(K).float(),
+            "T_s_t": torch.from_numpy(T).float(),
+            "pose_valid": torch.from_numpy(valid),
+            "index": index,
+        }
+        if self.with_gt:
+            item["gt"] = torch.from_numpy(self._image(frame.gt, geo, "gt"))[None].float()
+        return item
+
+    def _jitter(self, img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+        import kornia.enhance as ke
+
+        a = self.augment
+        x = img[None]
+        x = ke.adjust_brightness(x, float(rng.uniform(-a.brightness, a.brightness)), clip_output=True) if a.brightness else x
+        x = ke.adjust_contrast(x, float(rng.uniform(1 - a.contrast, 1 + a.contrast)), clip_output=True) if a.contrast else x
+        x = ke.adjust_saturation(x, float(rng.uniform(1 - a.saturation, 1 + a.saturation))) if a.saturation else x
+        x = ke.adjust_hue(x, float(rng.uniform(-a.hue, a.hue)) * 2 * np.pi) if a.hue else x
+        return x[0].clamp(0, 1)
+
+
+def _pnp_reader(method: str) -> PoseReader:
+    def read(seq: io.Sequence, offsets: Seq[int]) -> tuple[np.ndarray, np.ndarray]:
+        from .pose import read_pose_cache
+
+        return read_pose_cache(seq.root, method=method, offsets=offsets)
+
+    return read
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack a list of samples into a batch (tensors stacked, ``index`` as a tensor)."""
+    out = {}
+    for key in items[0]:
+        vals = [it[key] for it in items]
+        out[key] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else torch.tensor(vals)
+    return out
