@@ -44,4 +44,12 @@ def setup(seed: int = 0, threads: int = 2, figsize: tuple[float, float] = (8.0, 
     np.set_printoptions(precision=4, suppress=True, linewidth=100)
     torch.set_printoptions(precision=4, sci_mode=False, linewidth=100)
     os.environ["SELFDECO_PROGRESS"] = "0"
+    try:  # show returned Figures as PNG from the first one on
+        from IPython import get_ipython
+
+        ip = get_ipython()
+        if ip is not None:
+            ip.run_line_magic("matplotlib", "inline")
+    except ImportError:  # pragma: no cover - plain Python
+        pass
     warnings.filterwarnings("ignore", category=UserWarning, module="matplotlib")

@@ -27,7 +27,7 @@ from .geometry import accumulate_sweeps, lidar_to_sparse_depth
 from .io import SequenceWriter, atomic_write
 
 __all__ = ["LidarConfig", "SynthConfig", "Scene", "SyntheticSequence", "default_T_cam_lidar",
-           "make_scene", "generate_sequence", "write_synthetic", "write_synthetic_dataset", "intrinsics_for"]
+           "make_scene", "make_world", "generate_sequence", "write_synthetic", "write_synthetic_dataset", "intrinsics_for"]
 
 _EPS = 1e-6
 _INF = np.inf
@@ -398,6 +398,18 @@ class _Trajectory:
         return T
 
 
+def make_world(seed: int, n_boxes: int = 4, moving_object: bool = True):
+    """The scene and the camera trajectory of :func:`generate_sequence` with this seed.
+
+    Returns:
+        ``(scene, trajectory)`` where ``trajectory(time_s) -> (4, 4) T_world_cam`` is defined at any
+        time (also between frames, e.g. for LiDAR sweeps or a higher frame rate).
+    """
+    rng = np.random.default_rng(seed)
+    scene = Scene(rng, n_boxes=n_boxes, moving_object=moving_object)
+    return scene, _Trajectory(rng, scene)
+
+
 # ----------------------------------------------------------------------------- sequences
 
 
@@ -434,25 +446,23 @@ def generate_sequence(cfg: SynthConfig | None = None, **overrides) -> SyntheticS
     if isinstance(cfg.lidar, dict):
         cfg.lidar = LidarConfig(**cfg.lidar)
     _check_config(cfg)
-    rng = np.random.default_rng(cfg.seed)
-    scene = Scene(rng, cfg.n_boxes, cfg.moving_object)
-    traj = _Trajectory(rng, scene)
+    scene, traj = make_world(cfg.seed, cfg.n_boxes, cfg.moving_object)
     noise_rng = np.random.default_rng([cfg.seed, 1])
     K = intrinsics_for(cfg.width, cfg.height, cfg.hfov_deg)
     T_cam_lidar = np.asarray(cfg.lidar.T_cam_lidar, dtype=np.float64)
     size = (cfg.height, cfg.width)
     out = {k: [] for k in ("rgb", "sparse", "gt", "poses", "moving", "ceiling")}
     times = np.arange(cfg.frames) / cfg.fps
-    for t in times:
+    for i, t in enumerate(times):
         T_wc = traj(t)
         rgb, depth, ids = scene.render(T_wc, K, size, t, cfg.supersample)
         sweeps, T_ref = [], []
         T_wl = T_wc @ T_cam_lidar
         for k in range(cfg.lidar.sweeps):  # earlier sweeps, expressed in this frame's LiDAR frame
-            tk = t - k / cfg.lidar.rate_hz
-            T_wl_k = traj(tk) @ T_cam_lidar
+            tk = (i * cfg.lidar.rate_hz / cfg.fps - k) / cfg.lidar.rate_hz  # == times[i - k] when rates match
+            T_wl_k = T_wl if k == 0 else traj(tk) @ T_cam_lidar
             sweeps.append(scene.lidar_sweep(T_wl_k, tk, cfg.lidar, noise_rng))
-            T_ref.append(np.linalg.inv(T_wl) @ T_wl_k)
+            T_ref.append(np.eye(4) if k == 0 else np.linalg.inv(T_wl) @ T_wl_k)
         pts = accumulate_sweeps(sweeps, T_ref)
         sparse = lidar_to_sparse_depth(pts, T_cam_lidar, K, size)
         for key, val in zip(out, (rgb, sparse, depth, T_wc, ids == scene.moving_id, ids == 5)):

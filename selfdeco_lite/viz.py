@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["colorize_depth", "overlay_sparse", "depth_panels", "save_figure", "depth_range"]
+__all__ = ["colorize_depth", "overlay_sparse", "depth_panels", "save_figure", "depth_range", "training_curves"]
 
 INVALID_GREY = np.array([0.5, 0.5, 0.5])
 
@@ -85,3 +85,29 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
     return path
+
+
+def training_curves(log_csv: str | Path, val_csv: str | Path | None = None) -> Figure:
+    """Loss parts against step (left) and validation RMSE / MAE against step (right, if logged)."""
+    import csv
+
+    def read(path):
+        with open(path) as f:
+            rows = list(csv.DictReader(f))
+        return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+
+    log = read(log_csv)
+    val = read(val_csv) if val_csv is not None and Path(val_csv).exists() else {}
+    fig = Figure(figsize=(10, 3.5))
+    ax = fig.add_subplot(1, 2, 1)
+    for key in ("loss", "photo", "depth", "smooth", "supervised_l1"):
+        if key in log:
+            ax.plot(log["step"], log[key], label=key)
+    ax.set_xlabel("step"), ax.set_yscale("log"), ax.legend(fontsize=8), ax.set_title("training loss")
+    ax = fig.add_subplot(1, 2, 2)
+    for key in ("rmse", "mae"):
+        if key in val:
+            ax.plot(val["step"], val[key], "o-", label=f"val {key} (m)")
+    ax.set_xlabel("step"), ax.set_title("validation"), ax.legend(fontsize=8) if val else None
+    fig.tight_layout()
+    return fig
