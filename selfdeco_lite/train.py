@@ -1,0 +1,431 @@
+"""Training: the paper's recipe, exact resume, non-finite stop, CSV logs, DistributedDataParallel.
+
+The recipe (Sec. IV-B): Adam with betas (0.9, 0.999), learning rate 1e-4 halved every 10 epochs, 30
+epochs, batch 16, the total loss of :func:`selfdeco_lite.losses.total_loss` (lambda_d = 0.001,
+lambda_s = 0.1, alpha = 0.85). Everything is a field of :class:`TrainConfig`, set from a TOML/JSON file
+and/or command-line flags.
+
+Modes:
+
+* ``self`` -- SelfDeco's self-supervised objective (the default);
+* ``ma2019`` -- a Ma et al. 2019-style comparison: plain L1 photometric term averaged over the sources
+  (no SSIM, no min-reprojection, no auto-mask) plus the sparse-depth and smoothness terms;
+* ``supervised`` -- L1 to ``gt/`` where it is valid (a supervised baseline; the only mode that reads gt).
+
+Checkpoints (``RUN/checkpoint.pt``, written atomically) hold the model, optimiser, scheduler, step,
+epoch, position in the epoch, RNG states and the config, and **resume exactly**: the data order is a
+function of ``(seed, epoch)`` and the augmentation of ``(seed, epoch, index)``, so N steps + resume +
+N steps gives the same weights as 2N steps. A non-finite loss stops training with
+:class:`NonFiniteLossError` and leaves the last good checkpoint untouched.
+
+Multi-GPU / multi-process: run the same command under ``torchrun --nproc_per_node=K``; the trainer
+joins the process group (nccl on CUDA, gloo on CPU), wraps the model in DistributedDataParallel,
+splits each epoch's shuffled order between ranks, and logs / checkpoints on rank 0 only.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+
+from . import io
+from .data import AugmentConfig, SequenceDataset, collate
+
+__all__ = ["TrainConfig", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
+           "load_checkpoint", "build_model"]
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or inf; the last good checkpoint is left as it was."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run (saved as ``RUN/config.json``)."""
+
+    data: str = ""
+    out: str = "runs/train"
+    val_data: str | None = None  # sequence folders with gt/ for validation metrics; None: no validation
+    mode: str = "self"  # self | ma2019 | supervised
+    variant: str = "2es-1dp"
+    encoder: str = "resnet34"
+    width: float = 1.0
+    min_depth: float = 0.1
+    max_depth: float = 10.0
+    imagenet_weights: str | None = None
+    size: tuple[int, int] | None = None  # (W, H) training size; None: stored size
+    offsets: tuple[int, ...] = (-1, 1)
+    pose: str = "pnp"  # pnp | gt
+    pnp_method: str = "xfeat"
+    augment: bool = True
+    batch_size: int = 16
+    steps: int | None = None  # total optimiser steps; overrides epochs
+    epochs: int = 30
+    lr: float = 1e-4
+    lr_halve_every: int = 10  # epochs (or steps when lr_schedule_unit == "step")
+    lr_schedule_unit: str = "epoch"
+    betas: tuple[float, float] = (0.9, 0.999)
+    lambda_d: float = 1e-3
+    lambda_s: float = 0.1
+    alpha: float = 0.85
+    depth_reduction: str = "sum"  # the paper: a sum over measured pixels
+    seed: int = 0
+    num_workers: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    log_every: int = 10
+    checkpoint_every: int = 100  # steps; a checkpoint is also written at the end
+    val_every: int = 0  # steps; 0: once per epoch
+    progress: bool = True
+
+    def validate(self) -> None:
+        if self.mode not in ("self", "ma2019", "supervised"):
+            raise ValueError(f"mode: expected self, ma2019 or supervised, got {self.mode!r}")
+        if self.pose not in ("pnp", "gt"):
+            raise ValueError(f"pose: expected pnp or gt, got {self.pose!r}")
+        if self.lr_schedule_unit not in ("epoch", "step"):
+            raise ValueError(f"lr_schedule_unit: expected epoch or step, got {self.lr_schedule_unit!r}")
+        if self.batch_size < 1 or (self.steps is not None and self.steps < 1) or self.epochs < 1:
+            raise ValueError("batch_size, steps and epochs must be positive")
+        if not self.data:
+            raise ValueError("data: a folder of sequence folders is required")
+
+
+def load_config(path: str | Path | None = None, **overrides) -> TrainConfig:
+    """A :class:`TrainConfig` from a ``.toml`` / ``.json`` file, then ``overrides`` (``None`` values ignored)."""
+    values: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"config file not found: {path}")
+        if path.suffix == ".toml":
+            import tomllib
+
+            values = tomllib.loads(path.read_text())
+        else:
+            values = json.loads(path.read_text())
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"unknown config keys {unknown}; known: {sorted(names)}")
+    for key in ("size", "offsets", "betas"):
+        if values.get(key) is not None:
+            values[key] = tuple(values[key])
+    cfg = TrainConfig(**values)
+    cfg.validate()
+    return cfg
+
+
+# ----------------------------------------------------------------------------- data order
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """A shuffled order that is a pure function of ``(seed, epoch)``, split between ranks.
+
+    ``start`` skips the first batches of an epoch (exact resume). With ``world > 1`` the order is
+    padded to a multiple of ``world`` (as DistributedSampler does) and rank ``r`` takes every
+    ``world``-th index.
+    """
+
+    def __init__(self, n: int, seed: int, rank: int = 0, world: int = 1):
+        self.n, self.seed, self.rank, self.world = n, seed, rank, world
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = epoch, start
+
+    def order(self) -> list[int]:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        idx = torch.randperm(self.n, generator=g).tolist()
+        per_rank = math.ceil(self.n / self.world)
+        idx += idx[: per_rank * self.world - self.n]
+        return idx[self.rank :: self.world]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.order()[self.start :])
+
+    def __len__(self) -> int:
+        return max(0, math.ceil(self.n / self.world) - self.start)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def build_model(cfg: TrainConfig) -> torch.nn.Module:
+    from .model import SelfDeco, load_imagenet_weights
+
+    model = SelfDeco(variant=cfg.variant, encoder=cfg.encoder, min_depth=cfg.min_depth, max_depth=cfg.max_depth,
+                     width=cfg.width)
+    if cfg.imagenet_weights:
+        load_imagenet_weights(model, cfg.imagenet_weights)
+    return model
+
+
+def _device(name: str, local_rank: int) -> torch.device:
+    if name == "auto":
+        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+    if name == "cuda":
+        return torch.device(f"cuda:{local_rank}")
+    return torch.device(name)
+
+
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": torch.from_numpy(np.random.get_state()[1].astype(np.int64)),
+            "numpy_pos": int(np.random.get_state()[2]), "python": list(random.getstate()[1])}
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(("MT19937", state["numpy"].numpy().astype(np.uint32), state["numpy_pos"], 0, 0.0))
+    random.setstate((3, tuple(state["python"]), None))
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Read a checkpoint written by :class:`Trainer` (``weights_only=True``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(ckpt, dict) or "model" not in ckpt:
+        raise ValueError(f"{path}: not a selfdeco_lite checkpoint (no 'model' entry)")
+    return ckpt
+
+
+def _save_checkpoint(path: Path, payload: dict) -> None:
+    with io.atomic_write(path) as tmp:
+        torch.save(payload, tmp)
+
+
+# ----------------------------------------------------------------------------- trainer
+
+
+class Trainer:
+    """Runs a :class:`TrainConfig`. ``Trainer(cfg).fit()``; ``resume=True`` continues ``RUN/checkpoint.pt``."""
+
+    def __init__(self, cfg: TrainConfig, resume: bool = False):
+        cfg.validate()
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.device = _device(cfg.device, local_rank)
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        random.seed(cfg.seed)
+
+        pose = "gt" if cfg.pose == "gt" else "pnp"
+        self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, pose=pose,
+                                       pnp_method=cfg.pnp_method, augment=AugmentConfig() if cfg.augment else None,
+                                       with_gt=cfg.mode == "supervised", seed=cfg.seed)
+        self.val_dataset = None
+        if cfg.val_data:
+            self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size, pose="gt" if pose == "gt" else _no_pose,
+                                               augment=None, with_gt=True, seed=cfg.seed)
+        self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
+        self.steps_per_epoch = max(1, len(self.sampler) // cfg.batch_size)
+        self.total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * self.steps_per_epoch
+
+        self.model = build_model(cfg).to(self.device)
+        self.net = self.model
+        if self.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=cfg.betas)
+        halve = cfg.lr_halve_every * (self.steps_per_epoch if cfg.lr_schedule_unit == "epoch" else 1)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: 0.5 ** (step // max(1, halve)))
+        self.step = self.epoch = self.batch_in_epoch = 0
+        self.history: list[dict] = []
+        if resume:
+            self._resume()
+        elif self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            with io.atomic_write(self.out / "config.json") as tmp:
+                tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+
+    # ------------------------------------------------------------------ checkpoints
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def state(self) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "step": self.step, "epoch": self.epoch,
+                "batch_in_epoch": self.batch_in_epoch, "rng": _rng_state(),
+                "config": json.dumps(dataclasses.asdict(self.cfg)), "format": "selfdeco_lite/1"}
+
+    def save(self) -> None:
+        if self.rank == 0:
+            _save_checkpoint(self.checkpoint_path, self.state())
+        if self.world > 1:
+            dist.barrier()
+
+    def _resume(self) -> None:
+        ckpt = load_checkpoint(self.checkpoint_path, map_location=self.device)
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.step, self.epoch, self.batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
+        _set_rng_state(ckpt["rng"])
+
+    # ------------------------------------------------------------------ one step
+    def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """Forward + the mode's loss for one batch (already on the device)."""
+        from .losses import total_loss
+
+        out = self.net(batch["rgb_aug"], batch["sparse"])
+        cfg = self.cfg
+        if cfg.mode == "supervised":
+            gt = batch["gt"]
+            m = gt > 0
+            loss = (out["depth"] - gt).abs()[m].mean() if bool(m.any()) else out["depth"].sum() * 0
+            return loss, {"loss": loss.detach(), "supervised_l1": loss.detach()}
+        sources = list(batch["sources"].unbind(1))
+        poses = list(batch["T_s_t"].unbind(1))
+        ma = cfg.mode == "ma2019"
+        return total_loss(batch["rgb"], sources, poses, batch["pose_valid"], batch["K"], batch["sparse"],
+                          out["inv_depth"], lambda_d=cfg.lambda_d, lambda_s=cfg.lambda_s,
+                          alpha=0.0 if ma else cfg.alpha, automask=not ma, min_reproj=not ma,
+                          depth_reduction=cfg.depth_reduction)
+
+    def train_step(self, batch: dict) -> dict:
+        """One optimiser step; raises :class:`NonFiniteLossError` before touching the weights."""
+        self.net.train()
+        batch = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        loss, parts = self.loss(batch)
+        if not torch.isfinite(loss):
+            raise NonFiniteLossError(
+                f"non-finite loss {loss.item()} at step {self.step} (parts: "
+                + ", ".join(f"{k}={float(v):.4g}" for k, v in parts.items())
+                + f"); the last good checkpoint {self.checkpoint_path} is intact. Lower the learning rate or check the data.")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        return {k: float(v) for k, v in parts.items()}
+
+    # ------------------------------------------------------------------ validation
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Mean per-image depth metrics on ``val_data`` (metres)."""
+        from .metrics import aggregate_metrics, depth_metrics
+
+        self.net.eval()
+        per_image = []
+        for i in range(len(self.val_dataset)):
+            item = self.val_dataset[i]
+            pred = self.model(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device))["depth"]
+            per_image.append(depth_metrics(pred[0, 0].cpu(), item["gt"][0], min_depth=self.cfg.min_depth,
+                                           max_depth=self.cfg.max_depth))
+        return aggregate_metrics(per_image)
+
+    # ------------------------------------------------------------------ loop
+    def _loader(self) -> torch.utils.data.DataLoader:
+        return torch.utils.data.DataLoader(self.dataset, batch_size=self.cfg.batch_size, sampler=self.sampler,
+                                           num_workers=self.cfg.num_workers, collate_fn=collate, drop_last=True)
+
+    def fit(self) -> dict:
+        """Train until ``total_steps``; returns the last logged values."""
+        cfg = self.cfg
+        show = cfg.progress and self.rank == 0 and os.environ.get("SELFDECO_PROGRESS", "1") != "0"
+        bar = None
+        if show:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
+        last: dict = {}
+        t_last, n_img = time.perf_counter(), 0
+        try:
+            while self.step < self.total_steps:
+                self.dataset.set_epoch(self.epoch)
+                self.sampler.set_epoch(self.epoch, self.batch_in_epoch * cfg.batch_size)
+                for batch in self._loader():
+                    parts = self.train_step(batch)
+                    self.batch_in_epoch += 1
+                    n_img += cfg.batch_size * self.world
+                    if self.step % cfg.log_every == 0 or self.step == self.total_steps:
+                        dt = time.perf_counter() - t_last
+                        last = {"step": self.step, "epoch": self.epoch, "lr": self.scheduler.get_last_lr()[0],
+                                **parts, "images_per_s": n_img / max(dt, 1e-9)}
+                        t_last, n_img = time.perf_counter(), 0
+                        self._log("log.csv", last)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{parts['loss']:.4f}", refresh=False)
+                    if cfg.val_every and self.step % cfg.val_every == 0:
+                        self._validate_and_log()
+                    if self.step % cfg.checkpoint_every == 0:
+                        self.save()
+                    if self.step >= self.total_steps:
+                        break
+                else:
+                    self.epoch += 1
+                    self.batch_in_epoch = 0
+                    if not cfg.val_every:
+                        self._validate_and_log()
+                    continue
+                break
+        finally:
+            if bar is not None:
+                bar.close()
+        self.save()
+        if self.rank == 0:
+            self._plot()
+        return last
+
+    def _validate_and_log(self) -> None:
+        if self.val_dataset is None or self.rank != 0:
+            return
+        metrics = self.validate()
+        self._log("val.csv", {"step": self.step, "epoch": self.epoch, **metrics})
+
+    def _log(self, name: str, row: dict) -> None:
+        if self.rank != 0:
+            return
+        path = self.out / name
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def _plot(self) -> None:
+        from .viz import save_figure, training_curves
+
+        if (self.out / "log.csv").exists():
+            save_figure(training_curves(self.out / "log.csv", self.out / "val.csv"), self.out / "curves.png")
+
+
+def _no_pose(seq: io.Sequence, offsets) -> tuple[np.ndarray, np.ndarray]:
+    """Validation needs no poses: all flagged invalid."""
+    n = len(seq)
+    return np.tile(np.eye(4), (n, len(offsets), 1, 1)), np.zeros((n, len(offsets)), dtype=bool)
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> dict:
+    """Train (and clean up the process group under torchrun)."""
+    try:
+        return Trainer(cfg, resume=resume).fit()
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
