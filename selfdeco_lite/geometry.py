@@ -300,7 +300,7 @@ def resize_intrinsics(K: Tensor | np.ndarray, old_size: tuple[int, int], new_siz
     if min(h, w, h2, w2) <= 0:
         raise ValueError(f"resize_intrinsics: sizes must be positive, got {old_size} -> {new_size}")
     sx, sy = w2 / w, h2 / h
-    K2 = K.clone() if isinstance(K, Tensor) else np.array(K, dtype=np.float64, copy=True)
+    K2 = (K.clone() if K.is_floating_point() else K.double()) if isinstance(K, Tensor) else np.array(K, dtype=np.float64, copy=True)
     K2[..., 0, 0] = K[..., 0, 0] * sx
     K2[..., 0, 1] = K[..., 0, 1] * sx
     K2[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
@@ -311,7 +311,7 @@ def resize_intrinsics(K: Tensor | np.ndarray, old_size: tuple[int, int], new_siz
 
 def crop_intrinsics(K: Tensor | np.ndarray, top: int, left: int):
     """Intrinsics after cropping ``image[top:, left:]``: ``c_x' = c_x - left``, ``c_y' = c_y - top``."""
-    K2 = K.clone() if isinstance(K, Tensor) else np.array(K, dtype=np.float64, copy=True)
+    K2 = (K.clone() if K.is_floating_point() else K.double()) if isinstance(K, Tensor) else np.array(K, dtype=np.float64, copy=True)
     K2[..., 0, 2] = K[..., 0, 2] - left
     K2[..., 1, 2] = K[..., 1, 2] - top
     return K2
@@ -365,7 +365,8 @@ def lidar_to_sparse_depth(
     h, w = (int(s) for s in image_size)
     if h <= 0 or w <= 0:
         raise ValueError(f"image_size: expected positive (H, W), got {image_size}")
-    cam = p @ T[:3, :3].T + T[:3, 3]
+    with np.errstate(invalid="ignore", over="ignore"):
+        cam = p @ T[:3, :3].T + T[:3, 3]
     cam = cam[np.isfinite(cam).all(axis=1) & (cam[:, 2] > min_depth)]
     z = cam[:, 2]
     uvw = cam @ np.asarray(K, dtype=np.float64).T

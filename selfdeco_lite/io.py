@@ -128,7 +128,7 @@ def write_depth_png(path: str | os.PathLike, depth: np.ndarray) -> None:
         raise ValueError(f"depth: negative values (min {d.min():.3f} m) cannot be stored ({path})")
     if d.size and d.max() > MAX_DEPTH_PNG:
         raise ValueError(
-            f"depth: max {d.max():.3f} m exceeds {MAX_DEPTH_PNG:.2f} m, the largest value a uint16 PNG "
+            f"depth: max {d.max():.3f} m exceeds {MAX_DEPTH_PNG:.3f} m, the largest value a uint16 PNG "
             f"with scale 256 holds (is it in millimetres?) ({path})"
         )
     _imwrite(Path(path), np.round(d.astype(np.float64) * DEPTH_SCALE).astype(np.uint16))
@@ -239,6 +239,8 @@ def write_tum_poses(path: str | os.PathLike, poses: np.ndarray, timestamps: np.n
     R = P[:, :3, :3]
     if not np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-5):
         raise ValueError("poses: rotation blocks are not orthonormal")
+    if (np.linalg.det(R) < 0).any():
+        raise ValueError("poses: rotation blocks have determinant -1 (a reflection, not a rotation)")
     q = matrix_to_quaternion(torch.from_numpy(R)).numpy()
     rows = np.concatenate([ts[:, None], P[:, :3, 3], q], axis=1)
     with atomic_write(path) as tmp:

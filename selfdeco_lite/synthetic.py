@@ -30,6 +30,7 @@ __all__ = ["LidarConfig", "SynthConfig", "Scene", "SyntheticSequence", "default_
            "make_scene", "make_world", "generate_sequence", "write_synthetic", "write_synthetic_dataset", "intrinsics_for"]
 
 _EPS = 1e-6
+CEILING_ID = 5  # material id of the textureless ceiling
 _INF = np.inf
 
 # Rotation taking LiDAR axes (x fwd, y left, z up) to camera axes (x right, y down, z fwd).
@@ -57,6 +58,10 @@ class LidarConfig:
         sweeps: number of sweeps accumulated into one sparse map (the paper: 0.3 s of scans).
         rate_hz: sweep rate, used to time accumulated sweeps.
         T_cam_lidar: (4, 4) LiDAR -> camera transform, nested lists (JSON friendly).
+        see_ceiling: whether the ceiling returns echoes. ``False`` (default) reproduces the paper's
+            situation -- the ceiling is what the LiDAR "is not able to measure" (on its robot the
+            sensors face sideways) -- even when the handheld camera pitches up; ``True`` is a purely
+            rigid mount that measures whatever its beams hit.
     """
 
     beams: int = 16
@@ -67,6 +72,7 @@ class LidarConfig:
     sweeps: int = 1
     rate_hz: float = 10.0
     T_cam_lidar: list = field(default_factory=lambda: default_T_cam_lidar().tolist())
+    see_ceiling: bool = False
 
 
 @dataclass
@@ -351,7 +357,7 @@ class Scene:
             if rng is None:
                 raise ValueError("lidar_sweep: range_noise > 0 needs an rng")
             r = r + rng.normal(0, cfg.range_noise, size=r.shape)
-        keep = (r > 0.05) & (r < cfg.max_range)
+        keep = (r > 0.05) & (r < cfg.max_range) & (cfg.see_ceiling | (hit.material != CEILING_ID))
         return dirs_l[keep] * r[keep, None]
 
 
@@ -465,7 +471,7 @@ def generate_sequence(cfg: SynthConfig | None = None, **overrides) -> SyntheticS
             T_ref.append(np.eye(4) if k == 0 else np.linalg.inv(T_wl) @ T_wl_k)
         pts = accumulate_sweeps(sweeps, T_ref)
         sparse = lidar_to_sparse_depth(pts, T_cam_lidar, K, size)
-        for key, val in zip(out, (rgb, sparse, depth, T_wc, ids == scene.moving_id, ids == 5)):
+        for key, val in zip(out, (rgb, sparse, depth, T_wc, ids == scene.moving_id, ids == CEILING_ID)):
             out[key].append(val)
     return SyntheticSequence(
         rgb=np.stack(out["rgb"]), sparse=np.stack(out["sparse"]), gt=np.stack(out["gt"]), poses=np.stack(out["poses"]),

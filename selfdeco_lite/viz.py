@@ -48,7 +48,8 @@ def overlay_sparse(rgb: np.ndarray, sparse: np.ndarray, vmin: float | None = Non
     s = np.asarray(sparse)
     if radius > 0:  # make isolated points visible on small figures
         k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-        grown = cv2.dilate(np.where(s > 0, -s, -np.inf).astype(np.float32), k)  # keeps the nearest depth
+        grown = cv2.dilate(np.where(s > 0, -s, -np.inf).astype(np.float32), k, borderType=cv2.BORDER_CONSTANT,
+                           borderValue=-np.inf)  # keeps the nearest depth
         s = np.where(np.isfinite(grown), -grown, 0.0)
     col = colorize_depth(s, *(depth_range(s) if vmin is None or vmax is None else (vmin, vmax)))
     m = s > 0
