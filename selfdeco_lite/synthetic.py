@@ -88,6 +88,7 @@ class SynthConfig:
     supersample: int = 2
     n_boxes: int = 4
     moving_object: bool = True
+    motion_speed: float = 2.0  # time scale of the camera motion: about 8-10 cm and 5-7 degrees per frame
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
 
@@ -383,7 +384,8 @@ class _Trajectory:
     # Camera axes in the world at rest: x_c -> +x, y_c -> -z (down), z_c -> +y (forward).
     R0 = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
-    def __init__(self, rng: np.random.Generator, scene: Scene):
+    def __init__(self, rng: np.random.Generator, scene: Scene, speed: float = 1.0):
+        self.speed = speed
         self.centre = np.array([0.0, scene.room_lo[1] + 1.3, rng.uniform(1.2, 1.5)])
         self.pos_terms = [(rng.uniform(0.2, 0.4, 3) * [1.0, 0.8, 0.3], rng.uniform(0.08, 0.3, 3), rng.uniform(0, 2 * np.pi, 3))
                           for _ in range(2)]
@@ -393,6 +395,7 @@ class _Trajectory:
         self.roll = (np.radians(rng.uniform(3, 8)), rng.uniform(0.15, 0.3), rng.uniform(0, 2 * np.pi))
 
     def __call__(self, time_s: float) -> np.ndarray:
+        time_s = time_s * self.speed
         p = self.centre.copy()
         for amp, freq, phase in self.pos_terms:
             p += amp * np.sin(2 * np.pi * freq * time_s + phase)
@@ -404,8 +407,12 @@ class _Trajectory:
         return T
 
 
-def make_world(seed: int, n_boxes: int = 4, moving_object: bool = True):
+def make_world(seed: int, n_boxes: int = 4, moving_object: bool = True, motion_speed: float = 2.0):
     """The scene and the camera trajectory of :func:`generate_sequence` with this seed.
+
+    ``motion_speed`` scales the camera's time (2.0: about 8-10 cm and 5-7 degrees between frames at
+    10 fps, i.e. handheld video subsampled as the paper subsamples NYUv2; the moving object keeps its
+    own speed).
 
     Returns:
         ``(scene, trajectory)`` where ``trajectory(time_s) -> (4, 4) T_world_cam`` is defined at any
@@ -413,7 +420,7 @@ def make_world(seed: int, n_boxes: int = 4, moving_object: bool = True):
     """
     rng = np.random.default_rng(seed)
     scene = Scene(rng, n_boxes=n_boxes, moving_object=moving_object)
-    return scene, _Trajectory(rng, scene)
+    return scene, _Trajectory(rng, scene, speed=motion_speed)
 
 
 # ----------------------------------------------------------------------------- sequences
@@ -452,7 +459,7 @@ def generate_sequence(cfg: SynthConfig | None = None, **overrides) -> SyntheticS
     if isinstance(cfg.lidar, dict):
         cfg.lidar = LidarConfig(**cfg.lidar)
     _check_config(cfg)
-    scene, traj = make_world(cfg.seed, cfg.n_boxes, cfg.moving_object)
+    scene, traj = make_world(cfg.seed, cfg.n_boxes, cfg.moving_object, cfg.motion_speed)
     noise_rng = np.random.default_rng([cfg.seed, 1])
     K = intrinsics_for(cfg.width, cfg.height, cfg.hfov_deg)
     T_cam_lidar = np.asarray(cfg.lidar.T_cam_lidar, dtype=np.float64)

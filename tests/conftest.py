@@ -7,8 +7,12 @@ from typing import Callable
 
 import numpy as np
 import pytest
+import torch
 
 from selfdeco_lite import io
+
+# Small tensors: one thread is faster than two fighting over 2 cores (and results don't depend on it).
+torch.set_num_threads(1)
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
