@@ -1,8 +1,9 @@
 """Command line: ``python -m selfdeco_lite <command> ...`` (also installed as ``selfdeco-lite``).
 
 Commands:
-    synth   write synthetic indoor sequence folders
-    demo    the main job on the embedded synthetic default (figures + metrics under runs/demo)
+    synth     write synthetic indoor sequence folders
+    demo      the main job on the embedded synthetic default (figures + metrics under runs/demo)
+    evaluate  depth metrics of a model or a classical baseline (folder, NYUv2 or KITTI protocol)
 """
 
 from __future__ import annotations
@@ -73,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     d.add_argument("--quiet", action="store_true", help="no progress output")
     d.set_defaults(func=_cmd_demo)
+
+    from .evaluate import add_cli as add_evaluate
+
+    add_evaluate(sub)
     return p
 
 

@@ -47,6 +47,7 @@ __all__ = [
     "read_kitti_calib",
     "KittiCalib",
     "atomic_write",
+    "read_nyuv2_labeled",
 ]
 
 DEPTH_SCALE = 256.0
@@ -526,3 +527,13 @@ def read_kitti_calib(cam_to_cam_file: str | os.PathLike, velo_to_cam_file: str |
     T_baseline = np.eye(4)
     T_baseline[:3, 3] = np.linalg.solve(K, P[:, 3])
     return KittiCalib(K=K, T_cam2_velo=T_baseline @ R_rect @ T_cam0_velo, image_size=(int(size[1]), int(size[0])))
+
+
+def read_nyuv2_labeled(path: str | os.PathLike, indices=None):
+    """NYUv2's official labeled ``.mat`` (v7.3, HDF5): yields ``{"rgb": (480,640,3) uint8, "depth": (480,640) float32}``.
+
+    See :func:`selfdeco_lite.real_data.read_nyuv2_labeled` (MATLAB's transposed axes are undone there).
+    """
+    from .real_data import read_nyuv2_labeled as _read
+
+    return _read(path, indices=indices)

@@ -1,0 +1,195 @@
+"""Depth-completion metrics: one image at a time, averaged per image, reported in the benchmark's units.
+
+For one image with prediction ``p`` and ground truth ``g`` (metres) over the valid pixels ``V``
+(``g > 0``, finite, optionally ``min_depth <= g <= max_depth``), ``n = |V|``:
+
+.. math::
+
+    \\mathrm{RMSE} = \\sqrt{\\tfrac1n \\sum (p-g)^2}, \\quad
+    \\mathrm{MAE} = \\tfrac1n \\sum |p-g|, \\quad
+    \\mathrm{iRMSE} = \\sqrt{\\tfrac1n \\sum (1/p - 1/g)^2}, \\quad
+    \\mathrm{iMAE} = \\tfrac1n \\sum |1/p - 1/g|,
+
+    \\mathrm{AbsRel} = \\tfrac1n \\sum |p-g|/g, \\quad
+    \\delta_k = \\tfrac1n \\#\\{\\max(p/g, g/p) < 1.25^k\\}.
+
+:func:`depth_metrics` returns them in SI units (m, 1/m, fractions). A data set's score is the **mean
+over images** of the per-image values (:func:`aggregate_metrics`, the KITTI devkit's ``statMean``),
+not the value over all pixels pooled; the two differ (pooling lets the pixel-rich images dominate).
+:func:`to_units` converts for reporting: KITTI reports mm and 1/km, NYUv2 metres; both give delta
+in percent (unit systems ``"mm"`` and ``"m"``, :data:`UNITS`).
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Mapping
+
+import numpy as np
+import torch
+
+__all__ = ["METRIC_KEYS", "UNITS", "UNIT_ALIASES", "valid_mask", "depth_metrics", "aggregate_metrics", "to_units",
+           "unit_labels"]
+
+METRIC_KEYS = ("rmse", "mae", "irmse", "imae", "abs_rel", "delta1", "delta2", "delta3")
+"""The metrics of one image, in this order in tables and JSON."""
+
+_SQUARED = ("rmse", "irmse")  # pooled as root of the weighted mean square
+
+_PERCENT = {"delta1": ("%", 100.0), "delta2": ("%", 100.0), "delta3": ("%", 100.0)}
+UNITS: dict[str, dict[str, tuple[str, float]]] = {
+    "si": {"rmse": ("m", 1.0), "mae": ("m", 1.0), "irmse": ("1/m", 1.0), "imae": ("1/m", 1.0),
+           "abs_rel": ("1", 1.0), "delta1": ("fraction", 1.0), "delta2": ("fraction", 1.0),
+           "delta3": ("fraction", 1.0)},
+    "m": {"rmse": ("m", 1.0), "mae": ("m", 1.0), "irmse": ("1/m", 1.0), "imae": ("1/m", 1.0),
+          "abs_rel": ("1", 1.0), **_PERCENT},
+    "mm": {"rmse": ("mm", 1e3), "mae": ("mm", 1e3), "irmse": ("1/km", 1e3), "imae": ("1/km", 1e3),
+           "abs_rel": ("1", 1.0), **_PERCENT},
+}
+"""Reporting unit systems: metric -> (label, factor applied to the SI value). ``"si"`` is what
+:func:`depth_metrics` returns; ``"m"`` is NYUv2's (metres, delta in %); ``"mm"`` is KITTI's server (mm and
+1/km, delta in %). An inverse depth of x per metre is 1000 x per kilometre, so RMSE/MAE and iRMSE/iMAE
+are all multiplied by 1000 (the devkit computes in m and 1/m)."""
+
+UNIT_ALIASES = {"kitti": "mm", "nyuv2": "m"}
+"""Benchmark names accepted wherever a unit system is: ``"kitti"`` -> ``"mm"``, ``"nyuv2"`` -> ``"m"``."""
+
+
+def _units(units: str) -> str:
+    key = UNIT_ALIASES.get(units, units)
+    if key not in UNITS:
+        raise ValueError(f"units: expected one of {sorted(UNITS) + sorted(UNIT_ALIASES)}, got {units!r}")
+    return key
+
+
+def _as_numpy(x, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().to("cpu", torch.float64).numpy()
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a NumPy array or torch tensor of depths, got {type(x).__name__}") from None
+
+
+def _check_range(min_depth: float | None, max_depth: float | None) -> None:
+    for name, v in (("min_depth", min_depth), ("max_depth", max_depth)):
+        if v is not None and not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected None or a finite non-negative number of metres, got {v!r}")
+    if min_depth is not None and max_depth is not None and min_depth >= max_depth:
+        raise ValueError(f"min_depth ({min_depth}) must be smaller than max_depth ({max_depth})")
+
+
+def valid_mask(gt, min_depth: float | None = None, max_depth: float | None = None) -> np.ndarray:
+    """Pixels that count: ``g`` finite, ``g > 0`` and ``min_depth <= g <= max_depth`` where given.
+
+    Args:
+        gt: (...) ground-truth depth in metres, 0 = no measurement (array or tensor).
+
+    Returns:
+        Boolean array of ``gt``'s shape.
+    """
+    _check_range(min_depth, max_depth)
+    g = _as_numpy(gt, "gt")
+    m = np.isfinite(g) & (g > 0)
+    if min_depth is not None:
+        m &= g >= min_depth
+    if max_depth is not None:
+        m &= g <= max_depth
+    return m
+
+
+def depth_metrics(pred, gt, min_depth: float | None = None, max_depth: float | None = None) -> dict[str, float]:
+    """All metrics of one image in SI units (see the module docstring for the formulas).
+
+    Args:
+        pred: predicted depth in metres, any shape (e.g. (H, W)), NumPy array or torch tensor.
+        gt: ground truth of the same shape, metres, 0 (or NaN) = no measurement.
+        min_depth, max_depth: optional evaluation range on the ground truth (NYUv2: ``max_depth=10``).
+
+    Returns:
+        ``{"rmse", "mae" (m), "irmse", "imae" (1/m), "abs_rel", "delta1", "delta2", "delta3" (fractions),
+        "n_valid" (int)}``, computed in float64.
+
+    Raises:
+        ValueError: shapes differ; no valid pixel; the prediction is NaN/inf or not positive at a valid
+            pixel (fill holes first, e.g. with :func:`selfdeco_lite.baselines.nearest_fill`, as the KITTI
+            devkit does before it evaluates).
+    """
+    p, g = _as_numpy(pred, "pred"), _as_numpy(gt, "gt")
+    if p.shape != g.shape:
+        raise ValueError(f"pred has shape {p.shape} but gt has shape {g.shape}; they must match")
+    m = valid_mask(g, min_depth, max_depth)
+    n = int(m.sum())
+    if n == 0:
+        rng = f" inside [{min_depth}, {max_depth}] m" if min_depth is not None or max_depth is not None else ""
+        raise ValueError(f"gt: no valid ground-truth pixel (gt > 0{rng}); cannot evaluate an empty set")
+    p, g = p[m], g[m]
+    if not np.isfinite(p).all():
+        raise ValueError(f"pred: {int((~np.isfinite(p)).sum())} NaN/inf values at valid ground-truth pixels")
+    if (p <= 0).any():
+        raise ValueError(f"pred: {int((p <= 0).sum())} non-positive depths at valid ground-truth pixels; "
+                         "every evaluated pixel needs a positive prediction (fill holes before evaluating)")
+    e, ie = p - g, 1.0 / p - 1.0 / g
+    ratio = np.maximum(p / g, g / p)
+    out = {"rmse": float(np.sqrt(np.mean(e * e))), "mae": float(np.mean(np.abs(e))),
+           "irmse": float(np.sqrt(np.mean(ie * ie))), "imae": float(np.mean(np.abs(ie))),
+           "abs_rel": float(np.mean(np.abs(e) / g))}
+    for k in (1, 2, 3):
+        out[f"delta{k}"] = float(np.mean(ratio < 1.25 ** k))
+    out["n_valid"] = n
+    return out
+
+
+def aggregate_metrics(per_image: Iterable[Mapping[str, float]], weighting: str = "image") -> dict[str, float]:
+    """Combine per-image metrics into one score per metric.
+
+    ``weighting="image"`` (the benchmarks, KITTI devkit ``statMean``): the plain mean over images,
+    ``\\bar{m} = \\frac1N \\sum_i m_i``.
+
+    ``weighting="pixel"`` (what some third-party code does; for comparison only): every valid pixel of
+    every image weighs the same, ``\\sum_i n_i m_i / \\sum_i n_i``, and for RMSE / iRMSE the root of the
+    pooled mean square, ``\\sqrt{\\sum_i n_i m_i^2 / \\sum_i n_i}``. Needs ``n_valid`` per image.
+
+    Args:
+        per_image: dicts from :func:`depth_metrics` (extra keys are ignored).
+
+    Returns:
+        The metrics of :data:`METRIC_KEYS` plus ``n_images`` and ``n_valid`` (total valid pixels).
+    """
+    rows = list(per_image)
+    if not rows:
+        raise ValueError("per_image: no images to aggregate")
+    if weighting not in ("image", "pixel"):
+        raise ValueError(f"weighting: expected 'image' or 'pixel', got {weighting!r}")
+    missing = [k for k in METRIC_KEYS if any(k not in r for r in rows)]
+    if missing:
+        raise ValueError(f"per_image: every entry needs the keys {METRIC_KEYS}; missing {missing}")
+    has_n = all("n_valid" in r for r in rows)
+    if weighting == "pixel" and not has_n:
+        raise ValueError("per_image: weighting='pixel' needs 'n_valid' in every entry")
+    out: dict[str, float] = {}
+    if weighting == "image":
+        for k in METRIC_KEYS:
+            out[k] = float(np.mean([r[k] for r in rows]))
+    else:
+        w = np.array([r["n_valid"] for r in rows], dtype=np.float64)
+        for k in METRIC_KEYS:
+            v = np.array([r[k] for r in rows], dtype=np.float64)
+            out[k] = float(np.sqrt(np.sum(w * v * v) / w.sum())) if k in _SQUARED else float(np.sum(w * v) / w.sum())
+    out["n_images"] = len(rows)
+    if has_n:
+        out["n_valid"] = int(sum(int(r["n_valid"]) for r in rows))
+    return out
+
+
+def to_units(metrics: Mapping[str, float], units: str) -> dict[str, float]:
+    """Convert SI metrics for reporting: ``units`` is ``"si"``, ``"m"`` / ``"nyuv2"`` (m, %) or
+    ``"mm"`` / ``"kitti"`` (mm, 1/km, %). Keys outside :data:`METRIC_KEYS` (``n_valid``, names, ...) pass
+    through unchanged.
+    """
+    table = UNITS[_units(units)]
+    return {k: (float(v) * table[k][1] if k in table else v) for k, v in metrics.items()}
+
+
+def unit_labels(units: str) -> dict[str, str]:
+    """``{metric: unit label}`` for a unit system, e.g. ``{"rmse": "mm", "irmse": "1/km", ...}`` for ``"kitti"``."""
+    return {k: v[0] for k, v in UNITS[_units(units)].items()}
