@@ -31,6 +31,7 @@ __all__ = ["LidarConfig", "SynthConfig", "Scene", "SyntheticSequence", "default_
 
 _EPS = 1e-6
 CEILING_ID = 5  # material id of the textureless ceiling
+DEFAULT_MAX_DEPTH = 10.0  # metres: every synthetic room fits (diagonal < 10 m); the model's and baselines' cap
 _INF = np.inf
 
 # Rotation taking LiDAR axes (x fwd, y left, z up) to camera axes (x right, y down, z fwd).
