@@ -46,7 +46,7 @@ from . import io
 from .data import AugmentConfig, SequenceDataset, collate
 
 __all__ = ["TrainConfig", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
-           "load_checkpoint", "build_model"]
+           "load_checkpoint", "build_model", "load_model", "ModelPredictor", "load_predictor"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -429,3 +429,44 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
+
+
+# ----------------------------------------------------------------------------- inference
+
+
+def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> torch.nn.Module:
+    """The trained network of a checkpoint, in eval mode on ``device``."""
+    ckpt = load_checkpoint(checkpoint, map_location=device)
+    cfg = TrainConfig(**{**json.loads(ckpt["config"]), "imagenet_weights": None})
+    for key in ("size", "offsets", "betas"):
+        if getattr(cfg, key) is not None:
+            setattr(cfg, key, tuple(getattr(cfg, key)))
+    model = build_model(cfg)
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval()
+
+
+class ModelPredictor:
+    """A trained model as an evaluation predictor: ``(rgb (H,W,3) uint8, sparse (H,W) m, K) -> depth (H,W)``.
+
+    The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
+    """
+
+    def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
+        self.checkpoint = str(checkpoint)
+        self.device = torch.device(device)
+        self.model = load_model(checkpoint, self.device)
+
+    @torch.no_grad()
+    def __call__(self, rgb: np.ndarray, sparse: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
+        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float()[None].to(self.device) / 255.0
+        s = torch.from_numpy(np.ascontiguousarray(sparse, dtype=np.float32))[None, None].to(self.device)
+        return self.model(x, s)["depth"][0, 0].cpu().numpy()
+
+    def describe(self) -> str:
+        return f"checkpoint({self.checkpoint})"
+
+
+def load_predictor(checkpoint: str | Path, device: str | torch.device = "cpu") -> ModelPredictor:
+    """The extension point :func:`selfdeco_lite.evaluate.make_predictor` calls for ``--checkpoint``."""
+    return ModelPredictor(checkpoint, device)
