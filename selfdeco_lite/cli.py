@@ -3,6 +3,7 @@
 Commands:
     synth     write synthetic indoor sequence folders
     demo      the main job on the embedded synthetic default (figures + metrics under runs/demo)
+    poses     estimate and cache PnP-RANSAC poses between neighbouring frames (for training)
     train     train SelfDeco (self-supervised), a Ma et al. 2019-style or a supervised baseline
     predict   complete one sparse depth map with a trained checkpoint
     evaluate  depth metrics of a model or a classical baseline (folder, NYUv2 or KITTI protocol)
@@ -165,9 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true", help="no progress output")
     d.set_defaults(func=_cmd_demo)
 
-    _add_train(sub)
     from .evaluate import add_cli as add_evaluate
+    from .pose import add_cli as add_poses
 
+    add_poses(sub)
+    _add_train(sub)
     add_evaluate(sub)
     return p
 

@@ -82,7 +82,7 @@ def _resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def _resize_gt(gt: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     w, h = size
-    return cv2.resize(gt, (w, h), interpolation=cv2.INTER_NEAREST)
+    return cv2.resize(gt, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)  # the pixel whose centre is nearest
 
 
 class SequenceDataset(torch.utils.data.Dataset):
@@ -228,7 +228,8 @@ def _pnp_reader(method: str) -> PoseReader:
     def read(seq: io.Sequence, offsets: Seq[int]) -> tuple[np.ndarray, np.ndarray]:
         from .pose import read_pose_cache
 
-        return read_pose_cache(seq.root, method=method, offsets=offsets)
+        cache = read_pose_cache(seq.root, method=method, offsets=offsets)
+        return cache.T_s_t, cache.valid
 
     return read
 

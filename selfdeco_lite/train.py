@@ -89,6 +89,7 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 100  # steps; a checkpoint is also written at the end
     val_every: int = 0  # steps; 0: once per epoch
+    time_limit: float | None = None  # seconds of training after which to stop (and checkpoint); None: no limit
     progress: bool = True
 
     def validate(self) -> None:
@@ -199,7 +200,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # a text file, a truncated file, a pickle with foreign classes ...
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {e})") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt:
         raise ValueError(f"{path}: not a selfdeco_lite checkpoint (no 'model' entry)")
     return ckpt
@@ -307,7 +311,11 @@ class Trainer:
                           depth_reduction=cfg.depth_reduction)
 
     def train_step(self, batch: dict) -> dict:
-        """One optimiser step; raises :class:`NonFiniteLossError` before touching the weights."""
+        """One optimiser step; raises :class:`NonFiniteLossError` before touching parameters or optimiser.
+
+        (The forward pass in train mode has already updated BatchNorm running statistics in memory by
+        then; the checkpoint on disk is the last good state, and training stops.)
+        """
         self.net.train()
         batch = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         loss, parts = self.loss(batch)
@@ -354,6 +362,7 @@ class Trainer:
             bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
         last: dict = {}
         t_last, n_img = time.perf_counter(), 0
+        t_start = t_last
         try:
             while self.step < self.total_steps:
                 self.dataset.set_epoch(self.epoch)
@@ -375,14 +384,16 @@ class Trainer:
                         self._validate_and_log()
                     if self.step % cfg.checkpoint_every == 0:
                         self.save()
-                    if self.step >= self.total_steps:
+                    end_of_epoch = self.batch_in_epoch >= self.steps_per_epoch
+                    if (self.step >= self.total_steps and not end_of_epoch) or self._out_of_time(t_start):
                         break
                 else:
                     self.epoch += 1
                     self.batch_in_epoch = 0
                     if not cfg.val_every:
-                        self._validate_and_log()
-                    continue
+                        self._validate_and_log(epoch=self.epoch - 1)
+                    if self.step < self.total_steps and not self._out_of_time(t_start):
+                        continue
                 break
         finally:
             if bar is not None:
@@ -392,11 +403,21 @@ class Trainer:
             self._plot()
         return last
 
-    def _validate_and_log(self) -> None:
+    def _out_of_time(self, t_start: float) -> bool:
+        """Whether the time limit is reached -- decided on rank 0 and shared, so all ranks stop together."""
+        if self.cfg.time_limit is None:
+            return False
+        flag = torch.tensor([float(time.perf_counter() - t_start >= self.cfg.time_limit)], device=self.device)
+        if self.world > 1:
+            dist.broadcast(flag, src=0)
+        return bool(flag.item())
+
+    def _validate_and_log(self, epoch: int | None = None) -> None:
+        """Validation metrics to ``val.csv``; ``epoch`` is the (0-based) epoch just finished."""
         if self.val_dataset is None or self.rank != 0:
             return
         metrics = self.validate()
-        self._log("val.csv", {"step": self.step, "epoch": self.epoch, **metrics})
+        self._log("val.csv", {"step": self.step, "epoch": self.epoch if epoch is None else epoch, **metrics})
 
     def _log(self, name: str, row: dict) -> None:
         if self.rank != 0:

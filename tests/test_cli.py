@@ -1,0 +1,201 @@
+"""Smoke tests of ``python -m selfdeco_lite``: synth, train (+ resume), predict, evaluate, --help.
+
+Commands run in-process through :func:`selfdeco_lite.cli.main` (fast); one subprocess checks the
+``python -m`` entry point itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from selfdeco_lite import io
+from selfdeco_lite.cli import build_parser, main
+from selfdeco_lite.model import SelfDeco
+from selfdeco_lite.train import Trainer, load_checkpoint
+
+TINY = ["--size", "64x48", "--batch-size", "2", "--encoder", "resnet18", "--width", "0.125", "--pose", "gt", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("cli_data")
+    assert main(["synth", str(root), "--sequences", "2", "--frames", "5", "--size", "64x48"]) == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def run(data_root, tmp_path_factory) -> Path:
+    """A 2-step training run (``RUN/checkpoint.pt``)."""
+    out = tmp_path_factory.mktemp("cli_run") / "run"
+    assert main(["train", str(data_root), "--out", str(out), "--steps", "2", "--log-every", "1", *TINY]) == 0
+    return out
+
+
+def test_synth_writes_sequence_folders(data_root, tmp_path, capsys):
+    seqs = io.find_sequences(data_root)
+    assert [p.name for p in seqs] == ["seq_000", "seq_001"]
+    seq = io.read_sequence(seqs[1])
+    assert len(seq) == 5 and seq.image_size == (48, 64) and seq.has_gt and seq.poses is not None
+    assert main(["synth", str(tmp_path / "one"), "--frames", "2", "--size", "32x24", "--static"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    assert io.read_sequence(tmp_path / "one").image_size == (24, 32)
+
+
+@pytest.mark.parametrize("size, message", [("64", "WxH"), ("4x4", "at least 8x8"), ("axb", "WxH")])
+def test_synth_rejects_a_bad_size(tmp_path, capsys, size, message):
+    with pytest.raises(SystemExit) as e:
+        main(["synth", str(tmp_path / "x"), "--size", size])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_train_writes_a_checkpoint_with_a_state_dict(run, capsys):
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["step"] == 2
+    state = ckpt["model"]
+    assert isinstance(state, dict) and state and all(isinstance(v, torch.Tensor) for v in state.values())
+    SelfDeco("2es-1dp", encoder="resnet18", width=0.125).load_state_dict(state)  # the default variant, strict
+    for name in ("config.json", "log.csv", "curves.png"):
+        assert (run / name).is_file(), name
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["size"] == [64, 48] and cfg["pose"] == "gt" and cfg["steps"] == 2
+
+
+def test_train_resume_continues(run, data_root, tmp_path, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(run, out)
+    code = main(["train", str(data_root), "--out", str(out), "--steps", "3", "--log-every", "1", "--resume", *TINY])
+    assert code == 0
+    assert "done: step 3" in capsys.readouterr().out
+    assert load_checkpoint(out / "checkpoint.pt")["step"] == 3
+    steps = [line.split(",")[0] for line in (out / "log.csv").read_text().splitlines()[1:]]
+    assert steps == ["1", "2", "3"]
+
+
+def test_predict_writes_a_depth_png_of_the_input_size(run, data_root, tmp_path, capsys):
+    seq = data_root / "seq_000"
+    out = tmp_path / "pred.png"
+    assert main(["predict", "--checkpoint", str(run / "checkpoint.pt"), "--rgb", str(seq / "rgb" / "000002.png"),
+                 "--sparse", str(seq / "sparse" / "000002.png"), "--out", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    depth = io.read_depth_png(out)
+    assert depth.shape == (48, 64)
+    assert depth.min() >= 0.1 - 1 / 256 and depth.max() <= 10.0 + 1 / 256  # the network's output range
+
+
+def test_predict_rejects_mismatched_inputs(run, data_root, tmp_path, capsys):
+    small = tmp_path / "small.png"
+    io.write_depth_png(small, np.ones((24, 32), np.float32))
+    rgb = data_root / "seq_000" / "rgb" / "000000.png"
+    code = main(["predict", "--checkpoint", str(run / "checkpoint.pt"), "--rgb", str(rgb), "--sparse", str(small),
+                 "--out", str(tmp_path / "p.png")])
+    assert code == 2 and "--sparse" in capsys.readouterr().err
+    seq = data_root / "seq_000"
+    code = main(["predict", "--checkpoint", str(tmp_path / "none.pt"), "--rgb", str(seq / "rgb" / "000000.png"),
+                 "--sparse", str(seq / "sparse" / "000000.png"), "--out", str(tmp_path / "p.png")])
+    assert code == 2 and "not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("source", ["checkpoint", "baseline"])
+def test_evaluate_prints_a_table_and_writes_json(run, data_root, tmp_path, capsys, source):
+    args = ["--checkpoint", str(run / "checkpoint.pt")] if source == "checkpoint" else ["--baseline", "nn"]
+    out = tmp_path / "metrics.json"
+    assert main(["evaluate", str(data_root), *args, "--protocol", "folder", "--json", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "| method" in text and "rmse" in text
+    res = json.loads(out.read_text())
+    assert {"mean", "per_image", "units"} <= set(res)
+    assert res["mean"]["n_images"] == 10 and len(res["per_image"]) == 10
+    assert 0 < res["mean"]["rmse"] < 10 and res["units"]["rmse"] == "m"
+    assert ("checkpoint" in res["predictor"]) == (source == "checkpoint")
+
+
+def _subcommands() -> dict[str, argparse.ArgumentParser]:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(sub.choices)
+
+
+@pytest.mark.parametrize("command", ["synth", "demo", "train", "predict", "evaluate"])
+def test_help_documents_every_flag(command, capsys):
+    parser = _subcommands()[command]
+    with pytest.raises(SystemExit) as e:
+        main([command, "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for action in parser._actions:
+        for flag in action.option_strings:
+            assert flag in text, f"{command} --help does not list {flag}"
+        if not isinstance(action, argparse._HelpAction):
+            assert action.help, f"{command}: {action.option_strings or action.dest} has no help text"
+
+
+def test_top_level_help_lists_the_commands():
+    out = subprocess.run([sys.executable, "-m", "selfdeco_lite", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0
+    for command in ("synth", "demo", "train", "predict", "evaluate"):
+        assert command in out.stdout
+
+
+def test_train_pnp_without_cache_fails_clearly(data_root, tmp_path, capsys):
+    try:
+        from selfdeco_lite.pose import read_pose_cache  # noqa: F401
+    except ImportError:
+        pytest.skip("selfdeco_lite.pose.read_pose_cache is not available yet")
+    args = [a for a in TINY if a not in ("--pose", "gt")]
+    code = main(["train", str(data_root), "--out", str(tmp_path / "run"), "--steps", "1", "--pose", "pnp",
+                 "--method", "sift", *args])
+    err = capsys.readouterr().err
+    assert code == 2 and "pose cache not found" in err and "python -m selfdeco_lite poses" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_train_with_cached_pnp_poses(data_root, tmp_path, capsys):
+    pose = pytest.importorskip("selfdeco_lite.pose")
+    data = tmp_path / "data"
+    shutil.copytree(data_root, data)
+    pose.precompute_poses(data, method="sift", progress=False)
+    args = [a for a in TINY if a not in ("--pose", "gt")]
+    code = main(["train", str(data), "--out", str(tmp_path / "run"), "--steps", "1", "--pose", "pnp",
+                 "--method", "sift", *args])
+    assert code == 0, capsys.readouterr().err
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 1
+
+
+def test_the_poses_command_named_in_errors_exists(capsys):
+    """The missing-cache message says to run ``python -m selfdeco_lite poses``: the CLI must have it."""
+    pytest.importorskip("selfdeco_lite.pose")
+    with pytest.raises(SystemExit) as e:
+        main(["poses", "--help"])
+    assert e.value.code == 0 and "--method" in capsys.readouterr().out
+
+
+def test_train_stops_on_a_non_finite_loss_with_exit_code_3(data_root, tmp_path, capsys, monkeypatch):
+    original = Trainer.loss
+
+    def nan_loss(self, batch):
+        value, parts = original(self, batch)
+        return value * float("nan"), parts
+
+    monkeypatch.setattr(Trainer, "loss", nan_loss)
+    code = main(["train", str(data_root), "--out", str(tmp_path / "run"), "--steps", "2", *TINY])
+    assert code == 3 and "non-finite loss" in capsys.readouterr().err
+
+
+def test_train_rejects_bad_settings(data_root, tmp_path, capsys):
+    assert main(["train", str(data_root), "--out", str(tmp_path / "a"), "--steps", "0", *TINY]) == 2
+    assert "positive" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"learning_rate": 1.0}))
+    assert main(["train", str(data_root), "--out", str(tmp_path / "b"), "--config", str(bad), *TINY]) == 2
+    assert "learning_rate" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", str(data_root), "--out", str(tmp_path / "c"), "--steps", "2", "--epochs", "2"])
