@@ -1,0 +1,510 @@
+"""The SelfDeco depth-completion network and its ablation variants (Choi et al. 2021, Sec. III-B).
+
+Three parts (paper Fig. 2):
+
+* **RGB encoder** -- a ResNet-18/34 written here, whose ``state_dict`` keys and shapes are exactly
+  torchvision's (``conv1``, ``bn1``, ``layer1.0.conv1``, ..., without ``fc``), so ImageNet weights a
+  user already has load with :func:`load_imagenet_weights`. Training from scratch is the default
+  (nothing is downloaded). Features at 1/2 (``relu(bn1(conv1))``), 1/4, 1/8, 1/16 and 1/32.
+* **Depth encoder** -- a deep stack of sparse-convolution blocks (``sparse_conv``, no mask
+  normalisation) on the sparse depth and its mask, with features at the same five scales.
+* **Fusion + decoder** -- at every scale the depth features are (optionally) filtered by a
+  pixel-adaptive convolution guided by image features (``pac``; a small guidance branch maps the RGB
+  features to 16 channels, as in pacnet's joint upsampling), then concatenated with the RGB features
+  and used as skip connections by a decoder in the style of Ma et al. 2019 (transposed convolutions,
+  BN, LeakyReLU(0.2), concatenation). Heads at 1, 1/2, 1/4 and 1/8 predict inverse depth through a
+  sigmoid mapped to ``[1/max_depth, 1/min_depth]``.
+
+Variants (paper Fig. 7): ``1e-1d`` one encoder on ``concat(rgb, sparse)`` (early fusion); ``2e-1d``
+RGB encoder + plain-convolution depth encoder, concatenation; ``2es-1d`` sparse-convolution depth
+encoder, concatenation; ``2es-1dp`` the full model (sparse convolutions + PAC fusion).
+
+Input normalisation (inside :meth:`SelfDeco.forward`): RGB in [0, 1] is normalised with the ImageNet
+mean/std; sparse depth (metres, 0 = none) is divided by ``max_depth`` and its mask is ``sparse > 0``.
+
+Convention: inputs of any size are padded at the bottom and right to a multiple of 32 (RGB by
+replicating the border, sparse depth with zeros = "no measurement") and every output is cropped back:
+scale ``s = 2^i`` keeps the top-left ``ceil(H / s) x ceil(W / s)`` pixels, so pixel (0, 0) of every
+scale covers the same top-left corner of the image.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .pac import PacConv2d
+from .sparse_conv import SparseConv2d, SparseConvBlock, SparseSequential
+
+__all__ = [
+    "VARIANTS", "IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock", "ResNetEncoder", "PlainConvBlock", "DepthEncoder",
+    "PacFusion", "Decoder", "SelfDeco", "sigmoid_to_inv_depth", "load_imagenet_weights", "count_parameters",
+    "count_macs",
+]
+
+VARIANTS = ("1e-1d", "2e-1d", "2es-1d", "2es-1dp")
+RESNET_BLOCKS = {"resnet18": (2, 2, 2, 2), "resnet34": (3, 4, 6, 3)}
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+PAD_MULTIPLE = 32
+
+
+def _scaled(channels: int, width: float) -> int:
+    return max(1, int(round(channels * width)))
+
+
+def sigmoid_to_inv_depth(sigmoid: Tensor, min_depth: float, max_depth: float) -> Tensor:
+    """Map a sigmoid output in [0, 1] to inverse depth in ``[1/max_depth, 1/min_depth]`` (1/m).
+
+    .. math:: d = 1/D_{max} + (1/D_{min} - 1/D_{max})\\, \\sigma
+    """
+    lo, hi = 1.0 / max_depth, 1.0 / min_depth
+    return lo + (hi - lo) * sigmoid
+
+
+# ----------------------------------------------------------------------------- RGB encoder
+
+
+class BasicBlock(nn.Module):
+    """torchvision's ResNet basic block (same attribute names, so the same state-dict keys)."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(out_ch)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(out_ch, out_ch, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(out_ch)
+        self.downsample = None
+        if stride != 1 or in_ch != out_ch:
+            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm2d(out_ch))
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        return self.relu(self.bn2(self.conv2(out)) + identity)
+
+
+class ResNetEncoder(nn.Module):
+    """ResNet-18/34 feature extractor with torchvision's parameter names (no ``avgpool``/``fc``).
+
+    Args:
+        name: ``"resnet18"`` or ``"resnet34"``.
+        in_channels: 3 for RGB; 4 for the early-fusion variant (RGB + sparse depth).
+        width: channel multiplier (1.0 = torchvision's 64/128/256/512).
+
+    ``forward(x (B, in_channels, H, W))`` returns five features at 1/2, 1/4, 1/8, 1/16, 1/32 with
+    ``self.channels`` channels (H, W multiples of 32 give exact sizes).
+    """
+
+    def __init__(self, name: str = "resnet34", in_channels: int = 3, width: float = 1.0) -> None:
+        super().__init__()
+        if name not in RESNET_BLOCKS:
+            raise ValueError(f"name: expected one of {sorted(RESNET_BLOCKS)}, got {name!r}")
+        if not width > 0:
+            raise ValueError(f"width: expected > 0, got {width!r}")
+        self.name, self.in_channels, self.width = name, in_channels, float(width)
+        c = [_scaled(v, width) for v in (64, 128, 256, 512)]
+        self.channels = (c[0], c[0], c[1], c[2], c[3])
+        self.conv1 = nn.Conv2d(in_channels, c[0], 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(c[0])
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        in_ch = c[0]
+        for i, (n_blocks, out_ch) in enumerate(zip(RESNET_BLOCKS[name], c)):
+            blocks = [BasicBlock(in_ch if j == 0 else out_ch, out_ch, 2 if (j == 0 and i > 0) else 1)
+                      for j in range(n_blocks)]
+            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
+            in_ch = out_ch
+        for m in self.modules():  # torchvision's initialisation
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        f1 = self.relu(self.bn1(self.conv1(x)))
+        f2 = self.layer1(self.maxpool(f1))
+        f3 = self.layer2(f2)
+        f4 = self.layer3(f3)
+        return [f1, f2, f3, f4, self.layer4(f4)]
+
+
+def load_imagenet_weights(model: nn.Module, path: str | os.PathLike) -> int:
+    """Load a torchvision-format ResNet state dict (e.g. ``resnet34-*.pth``) into the RGB encoder.
+
+    Args:
+        model: a :class:`SelfDeco` (its ``rgb_encoder`` is loaded) or a :class:`ResNetEncoder`.
+        path: file saved with ``torch.save(resnet.state_dict(), path)``; read with ``weights_only=True``.
+
+    ``fc.*`` is ignored. ``*.num_batches_tracked`` may be absent (files older than torch 0.4.1); it
+    then keeps its current value. For a 4-channel early-fusion encoder (variant ``1e-1d``) the RGB
+    filters fill ``conv1.weight[:, :3]`` and the sparse-depth filters are set to zero, so the loaded
+    network starts out as the ImageNet one.
+
+    Returns:
+        The number of tensors loaded.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: ``width != 1`` (channels differ from torchvision's), a missing or unexpected key,
+            or a shape mismatch (the message names the key and both shapes).
+    """
+    enc = model.rgb_encoder if isinstance(model, SelfDeco) else model
+    if not isinstance(enc, ResNetEncoder):
+        raise ValueError(f"model: expected a SelfDeco or ResNetEncoder, got {type(model).__name__}")
+    if enc.width != 1.0:
+        raise ValueError(f"model: width={enc.width:g} gives ResNet channels {enc.channels[1:]}, but ImageNet "
+                         f"weights are for width=1.0 (64, 128, 256, 512); build the model with width=1.0")
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"path: no ImageNet weights file at {path}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
+        raise ValueError(f"path: expected a torchvision state dict (str -> Tensor) in {path}, "
+                         f"got {type(state).__name__}")
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    own = enc.state_dict()
+    unexpected = sorted(set(state) - set(own))
+    if unexpected:
+        raise ValueError(f"path: {len(unexpected)} unexpected keys for a {enc.name} encoder in {path}, "
+                         f"e.g. {unexpected[:3]} (a different ResNet?)")
+    missing = [k for k in own if k not in state and not k.endswith("num_batches_tracked")]
+    if missing:
+        raise ValueError(f"path: {len(missing)} keys of a {enc.name} encoder missing in {path}, e.g. {missing[:3]}")
+    new = dict(own)
+    for key, value in state.items():
+        want = own[key].shape
+        if key == "conv1.weight" and enc.in_channels > 3 and value.shape == (want[0], 3, *want[2:]):
+            value = torch.cat([value, value.new_zeros(want[0], enc.in_channels - 3, *want[2:])], dim=1)
+        if value.shape != want:
+            raise ValueError(f"path: shape mismatch for key {key!r}: file has {tuple(value.shape)}, "
+                             f"model expects {tuple(want)}")
+        new[key] = value.to(own[key].dtype)
+    enc.load_state_dict(new, strict=True)
+    return len(state)
+
+
+# ----------------------------------------------------------------------------- depth encoder
+
+
+class PlainConvBlock(nn.Module):
+    """Standard convolution + ReLU with the sparse blocks' interface ``(x, m) -> (y, maxpool(m))``.
+
+    The mask is only carried along (for the ``2e-1d`` ablation): the convolution sees the zeros of
+    unobserved pixels as if they were measurements.
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 3, stride: int = 1) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_ch, out_ch, kernel_size, stride, (kernel_size - 1) // 2)
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        k, s = self.conv.kernel_size[0], self.conv.stride[0]
+        return self.act(self.conv(x)), F.max_pool2d(mask, k, s, (k - 1) // 2)
+
+
+class DepthEncoder(nn.Module):
+    """Deep stack of sparse-convolution blocks on the sparse depth (paper Sec. III-B.1).
+
+    A full-resolution stem (5x5) followed by five stages; stage ``i`` halves the resolution with a
+    strided 3x3 block and adds ``blocks_per_stage - 1`` more 3x3 blocks. With the defaults that is 11
+    stacked sparse convolutions.
+
+    Args:
+        channels: stem and stage widths ``(c0, c1, ..., c5)`` (stages at 1/2 ... 1/32).
+        blocks_per_stage: blocks per stage (>= 1).
+        sparse: sparse convolutions (``2es-*``) or plain convolutions (``2e-1d``).
+        normalize: Uhrig's mask normalisation in every sparse convolution (for comparison only).
+
+    ``forward(depth (B, 1, H, W), mask (B, 1, H, W))`` returns the five stage outputs.
+    Weights use Kaiming-normal (fan-in, ReLU) initialisation and zero bias, which keeps activations
+    from vanishing through the deep stack (there is no batch normalisation).
+    """
+
+    def __init__(self, channels: tuple[int, ...] = (16, 32, 64, 128, 256, 256), blocks_per_stage: int = 2,
+                 sparse: bool = True, normalize: bool = False) -> None:
+        super().__init__()
+        if len(channels) != 6:
+            raise ValueError(f"channels: expected 6 widths (stem + 5 stages), got {channels}")
+        if blocks_per_stage < 1:
+            raise ValueError(f"blocks_per_stage: expected >= 1, got {blocks_per_stage}")
+
+        def block(i: int, o: int, k: int, s: int) -> nn.Module:
+            return SparseConvBlock(i, o, k, s, normalize) if sparse else PlainConvBlock(i, o, k, s)
+
+        self.sparse, self.channels = sparse, tuple(channels[1:])
+        self.stem = block(1, channels[0], 5, 1)
+        self.stages = nn.ModuleList(
+            SparseSequential(block(channels[i], channels[i + 1], 3, 2),
+                             *[block(channels[i + 1], channels[i + 1], 3, 1) for _ in range(blocks_per_stage - 1)])
+            for i in range(5))
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, SparseConv2d)):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+
+    def forward(self, depth: Tensor, mask: Tensor) -> list[Tensor]:
+        x, m = self.stem(depth, mask)
+        feats = []
+        for stage in self.stages:
+            x, m = stage(x, m)
+            feats.append(x)
+        return feats
+
+    def forward_with_masks(self, depth: Tensor, mask: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Like :meth:`forward` but returns ``(features, mask)`` of the stem and of every stage."""
+        x, m = self.stem(depth, mask)
+        out = [(x, m)]
+        for stage in self.stages:
+            x, m = stage(x, m)
+            out.append((x, m))
+        return out
+
+
+# ----------------------------------------------------------------------------- fusion and decoder
+
+
+class PacFusion(nn.Module):
+    """Image-guided filtering of depth features: ``relu(PAC(v, f = guide(rgb_features)))``.
+
+    The guidance branch (3x3 conv, ReLU, 1x1 conv) maps RGB features to ``guide_channels`` features
+    ``f``; the PAC kernel ``exp(-0.5 ||f_i - f_j||^2)`` then lets depth features ``v`` spread only
+    between pixels that look alike (paper Eq. 6).
+    """
+
+    def __init__(self, depth_ch: int, rgb_ch: int, guide_channels: int = 16, kernel_size: int = 3,
+                 hidden: int = 32) -> None:
+        super().__init__()
+        self.guide = nn.Sequential(nn.Conv2d(rgb_ch, hidden, 3, 1, 1), nn.ReLU(inplace=True),
+                                   nn.Conv2d(hidden, guide_channels, 1))
+        self.pac = PacConv2d(depth_ch, depth_ch, kernel_size)
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, depth_feat: Tensor, rgb_feat: Tensor) -> Tensor:
+        return self.act(self.pac(depth_feat, self.guide(rgb_feat)))
+
+
+def _up_block(in_ch: int, out_ch: int) -> nn.Sequential:
+    """x2 up-sampling as in Ma et al. 2019: ConvTranspose(3, stride 2, pad 1, out-pad 1) + BN + LeakyReLU."""
+    return nn.Sequential(nn.ConvTranspose2d(in_ch, out_ch, 3, 2, 1, output_padding=1, bias=False),
+                         nn.BatchNorm2d(out_ch), nn.LeakyReLU(0.2, inplace=True))
+
+
+class Decoder(nn.Module):
+    """Ma-et-al.-style decoder: five x2 up-sampling blocks with skip concatenation, sigmoid heads.
+
+    Args:
+        skip_channels: channels of the skips at 1/2, 1/4, 1/8, 1/16, 1/32 (the last is the input).
+        channels: output widths of the up-sampling blocks to 1/16, 1/8, 1/4, 1/2, 1.
+
+    ``forward(skips)`` returns sigmoid maps at 1, 1/2, 1/4, 1/8 (finest first), each (B, 1, h, w).
+    """
+
+    def __init__(self, skip_channels: tuple[int, ...], channels: tuple[int, ...] = (256, 128, 64, 32, 16)) -> None:
+        super().__init__()
+        if len(skip_channels) != 5 or len(channels) != 5:
+            raise ValueError(f"skip_channels, channels: expected 5 each, got {skip_channels}, {channels}")
+        ups, in_ch = [], skip_channels[4]
+        for i, out_ch in enumerate(channels):
+            ups.append(_up_block(in_ch, out_ch))
+            in_ch = out_ch + (skip_channels[3 - i] if i < 4 else 0)
+        self.ups = nn.ModuleList(ups)
+        head_in = [channels[1] + skip_channels[2], channels[2] + skip_channels[1], channels[3] + skip_channels[0],
+                   channels[4]]  # at 1/8, 1/4, 1/2, 1
+        self.heads = nn.ModuleList(nn.Conv2d(c, 1, 3, 1, 1) for c in head_in)
+
+    def forward(self, skips: list[Tensor]) -> list[Tensor]:
+        x, outs = skips[4], []
+        for i, up in enumerate(self.ups):
+            x = up(x)
+            if i < 4:
+                x = torch.cat([x, skips[3 - i]], dim=1)
+            if i >= 1:
+                outs.append(torch.sigmoid(self.heads[i - 1](x)))
+        return outs[::-1]
+
+
+# ----------------------------------------------------------------------------- SelfDeco
+
+
+class SelfDeco(nn.Module):
+    """SelfDeco depth completion network or one of its ablation variants.
+
+    Args:
+        variant: ``"1e-1d"``, ``"2e-1d"``, ``"2es-1d"`` or ``"2es-1dp"`` (full model).
+        encoder: ``"resnet18"`` or ``"resnet34"`` (paper: ResNet-34).
+        min_depth, max_depth: range of the predicted depth in metres.
+        width: channel multiplier of every part (1.0 = paper size; e.g. 0.25 for CPU-sized runs).
+        guide_channels: channels of the PAC guidance features.
+        pac_kernel_size: PAC kernel size.
+        init_depth: if given, the output biases start at this depth (:meth:`init_output_depth`).
+
+    ``forward(rgb (B, 3, H, W) in [0, 1], sparse (B, 1, H, W) metres, 0 = none)`` returns
+    ``{"inv_depth": [4 maps (B, 1, ceil(H/s), ceil(W/s)), s = 1, 2, 4, 8], "depth": (B, 1, H, W)}``,
+    inverse depth in ``[1/max_depth, 1/min_depth]`` and ``depth = 1 / inv_depth[0]`` in metres.
+    """
+
+    def __init__(self, variant: str = "2es-1dp", encoder: str = "resnet34", min_depth: float = 0.1,
+                 max_depth: float = 10.0, width: float = 1.0, guide_channels: int = 16,
+                 pac_kernel_size: int = 3, init_depth: float | None = None) -> None:
+        super().__init__()
+        if variant not in VARIANTS:
+            raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+        if not 0 < min_depth < max_depth:
+            raise ValueError(f"min_depth, max_depth: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
+        self.variant, self.min_depth, self.max_depth, self.width = variant, float(min_depth), float(max_depth), width
+        self.rgb_encoder = ResNetEncoder(encoder, 4 if variant == "1e-1d" else 3, width)
+        rgb_ch = self.rgb_encoder.channels
+        self.depth_encoder, self.fusion = None, None
+        skip_ch = rgb_ch
+        if variant != "1e-1d":
+            d_ch = tuple(_scaled(c, width) for c in (16, 32, 64, 128, 256, 256))
+            self.depth_encoder = DepthEncoder(d_ch, sparse=variant != "2e-1d")
+            skip_ch = tuple(r + d for r, d in zip(rgb_ch, self.depth_encoder.channels))
+            if variant == "2es-1dp":
+                self.fusion = nn.ModuleList(PacFusion(d, r, guide_channels, pac_kernel_size)
+                                            for d, r in zip(self.depth_encoder.channels, rgb_ch))
+        self.decoder = Decoder(skip_ch, tuple(_scaled(c, width) for c in (256, 128, 64, 32, 16)))
+        if init_depth is not None:
+            self.init_output_depth(init_depth)
+        self.register_buffer("rgb_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("rgb_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @torch.no_grad()
+    def init_output_depth(self, depth: float) -> None:
+        """Set the decoder heads' biases so that the untrained network predicts about ``depth`` metres.
+
+        By default the sigmoid starts near 0.5, i.e. an inverse depth half-way between ``1/max_depth``
+        and ``1/min_depth`` -- about 0.2 m for the default range, far nearer than any indoor scene.
+        ``sigma = (1/depth - 1/max) / (1/min - 1/max)`` and the bias is its logit (beyond the paper; it
+        makes short CPU runs count).
+        """
+        if not self.min_depth < depth < self.max_depth:
+            raise ValueError(f"init_depth: expected a depth inside ({self.min_depth}, {self.max_depth}) m, got {depth}")
+        lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
+        s = (1.0 / depth - lo) / (hi - lo)
+        for head in self.decoder.heads:
+            head.bias.fill_(float(np.log(s / (1 - s))))
+
+    def _check_inputs(self, rgb: Tensor, sparse: Tensor) -> None:
+        if not isinstance(rgb, Tensor) or rgb.dim() != 4 or rgb.shape[1] != 3:
+            raise ValueError(f"rgb: expected shape (B, 3, H, W), got {getattr(rgb, 'shape', type(rgb).__name__)}")
+        if not isinstance(sparse, Tensor) or sparse.dim() != 4 or sparse.shape[1] != 1:
+            raise ValueError(f"sparse: expected shape (B, 1, H, W), got "
+                             f"{getattr(sparse, 'shape', type(sparse).__name__)}")
+        if sparse.shape[0] != rgb.shape[0] or sparse.shape[2:] != rgb.shape[2:]:
+            raise ValueError(f"sparse: expected shape ({rgb.shape[0]}, 1, {rgb.shape[2]}, {rgb.shape[3]}) to match "
+                             f"rgb, got {tuple(sparse.shape)}")
+
+    def forward(self, rgb: Tensor, sparse: Tensor) -> dict[str, Tensor | list[Tensor]]:
+        self._check_inputs(rgb, sparse)
+        h, w = rgb.shape[2:]
+        ph, pw = -h % PAD_MULTIPLE, -w % PAD_MULTIPLE
+        if ph or pw:  # bottom/right padding; replicate the image, no measurements in the padding
+            rgb = F.pad(rgb, (0, pw, 0, ph), mode="replicate")
+            sparse = F.pad(sparse, (0, pw, 0, ph))
+        x_rgb = (rgb - self.rgb_mean) / self.rgb_std
+        mask = (sparse > 0).to(sparse.dtype)
+        x_d = sparse / self.max_depth
+        if self.depth_encoder is None:
+            skips = self.rgb_encoder(torch.cat([x_rgb, x_d], dim=1))
+        else:
+            f_rgb = self.rgb_encoder(x_rgb)
+            f_d = self.depth_encoder(x_d, mask)
+            if self.fusion is not None:
+                f_d = [fuse(d, r) for fuse, d, r in zip(self.fusion, f_d, f_rgb)]
+            skips = [torch.cat([r, d], dim=1) for r, d in zip(f_rgb, f_d)]
+        inv = []
+        for i, sig in enumerate(self.decoder(skips)):
+            s = 2 ** i
+            inv.append(sigmoid_to_inv_depth(sig[:, :, :math.ceil(h / s), :math.ceil(w / s)],
+                                            self.min_depth, self.max_depth))
+        return {"inv_depth": inv, "depth": 1.0 / inv[0]}
+
+    def extra_repr(self) -> str:
+        return (f"variant={self.variant!r}, encoder={self.rgb_encoder.name!r}, width={self.width}, "
+                f"depth range=[{self.min_depth}, {self.max_depth}] m")
+
+
+# ----------------------------------------------------------------------------- size
+
+
+def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters (all, or only those with ``requires_grad``)."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
+
+
+def _layer_macs(module: nn.Module, inputs: tuple, output) -> int:
+    out = output[0] if isinstance(output, tuple) else output
+    if isinstance(module, nn.Conv2d):
+        k = module.kernel_size[0] * module.kernel_size[1]
+        return out.numel() * module.in_channels // module.groups * k
+    if isinstance(module, nn.ConvTranspose2d):  # every input pixel is spread over a k x k window
+        k = module.kernel_size[0] * module.kernel_size[1]
+        return inputs[0].numel() * module.out_channels // module.groups * k
+    if isinstance(module, nn.Linear):
+        return out.numel() * module.in_features
+    if isinstance(module, SparseConv2d):  # conv of x*m (+ the single-channel count if normalised)
+        k = module.kernel_size ** 2
+        n_pix = out.numel() // module.out_ch
+        return out.numel() * module.in_ch * k + (n_pix * k if module.normalize else 0)
+    if isinstance(module, PacConv2d):  # W-multiply-adds + kernel (Cg squared differences per tap)
+        k = module.kernel_size ** 2
+        n_pix = out.numel() // module.out_ch
+        return out.numel() * module.in_ch * k + n_pix * k * inputs[1].shape[1]
+    return 0
+
+
+def count_macs(model: nn.Module, height: int = 0, width: int = 0, breakdown: bool = False,
+               inputs: tuple[Tensor, ...] | None = None) -> int | dict[str, int]:
+    """Multiply-adds of one forward pass of a :class:`SelfDeco` on a (1, 3, H, W) + (1, 1, H, W) input.
+
+    Counted with forward hooks on ``Conv2d``, ``ConvTranspose2d``, ``Linear``, ``SparseConv2d`` and
+    ``PacConv2d`` (PAC: ``Cout Cin k^2`` per pixel plus ``Cg k^2`` for its kernel). Element-wise
+    operations (BN, activations, poolings) are not counted. The count is for the internally padded
+    size (multiples of 32), i.e. the work actually done. Runs in eval mode without gradients; a model
+    built on the meta device (``with torch.device("meta"): SelfDeco(...)``) gives the same count without
+    allocating or computing anything.
+
+    Args:
+        model: a :class:`SelfDeco` (or any module, with ``inputs``).
+        height, width: input size (ignored when ``inputs`` is given).
+        breakdown: return totals per layer type instead of the sum.
+        inputs: the positional inputs of ``model`` (default: zero rgb and sparse of the given size).
+
+    Returns:
+        The total, or with ``breakdown=True`` a dict of totals per layer type.
+    """
+    if inputs is None and (height < 1 or width < 1):
+        raise ValueError(f"height, width: expected positive ints, got {height}, {width}")
+    totals: dict[str, int] = {}
+
+    def hook(module: nn.Module, inputs: tuple, output) -> None:
+        name = type(module).__name__
+        totals[name] = totals.get(name, 0) + _layer_macs(module, inputs, output)
+
+    kinds = (nn.Conv2d, nn.ConvTranspose2d, nn.Linear, SparseConv2d, PacConv2d)
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, kinds)]
+    was_training = model.training
+    p = next(model.parameters())
+    try:
+        model.eval()
+        with torch.no_grad():
+            if inputs is None:
+                inputs = (torch.zeros(1, 3, height, width, dtype=p.dtype, device=p.device),
+                          torch.zeros(1, 1, height, width, dtype=p.dtype, device=p.device))
+            model(*inputs)
+    finally:
+        model.train(was_training)
+        for h in handles:
+            h.remove()
+    return totals if breakdown else sum(totals.values())
