@@ -1,12 +1,14 @@
 """The main job on the embedded synthetic default (``make demo`` / ``python -m selfdeco_lite demo``).
 
-Stages (each later issue appends one): synthesise sequences -> read them back and measure the
-LiDAR input -> check the ground truth photometrically (warp with gt depth and pose) -> evaluate the
-classical baselines -> figures. Everything lands under ``OUT``::
+Stages: synthesise training and held-out sequences -> read them back and measure the LiDAR input ->
+check the ground truth photometrically (warp with gt depth and pose) -> relative poses by XFeat +
+PnP-RANSAC, cached -> self-supervised training of the full model on the CPU -> evaluation of the
+trained model and the classical baselines on the held-out sequences -> figures. Under ``OUT``::
 
-    OUT/data/seq_000/ ...    sequence folders
-    OUT/figures/*.png        input / sparse overlay / ground truth
-    OUT/metrics.md           the metrics table (also metrics.json)
+    OUT/data/{train,val}/seq_*/   sequence folders (+ the PnP pose cache)
+    OUT/run/                      checkpoint.pt, config.json, log.csv, curves.png
+    OUT/figures/*.png             inputs, prediction vs baselines vs ground truth, training curves
+    OUT/metrics.md                the metrics tables (also metrics.json)
 """
 
 from __future__ import annotations
@@ -27,9 +29,11 @@ from .warp import inverse_warp
 
 __all__ = ["run_demo", "sequence_stats", "photometric_check"]
 
-DEMO_SEQUENCES = 2
+DEMO_SEQUENCES = 3
+DEMO_VAL_SEQUENCES = 2
 DEMO_FRAMES = 12
 DEMO_SIZE = (160, 120)
+DEMO_TRAIN_STEPS = 300
 
 
 def _log(progress: bool, msg: str) -> None:
@@ -94,55 +98,110 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out: Path, seed: int = 0, progress: bool = True) -> dict:
-    """Run every stage that exists end to end; returns the metrics written to ``out/metrics.json``."""
+def _pose_stage(seqs: list[Path], progress: bool) -> dict:
+    """PnP-RANSAC poses (XFeat) for every adjacent pair, cached; their errors against poses.txt."""
+    from .pose import evaluate_poses, precompute_poses, read_pose_cache
+
+    precompute_poses(seqs[0].parent, method="xfeat", offsets=(-1, 1), progress=progress)
+    est, gt = [], []
+    for p in seqs:
+        seq, cache = io.read_sequence(p), read_pose_cache(p, method="xfeat", offsets=(-1, 1))
+        P = torch.from_numpy(seq.poses)
+        for t in range(len(seq)):
+            for j, o in enumerate(cache.offsets):
+                if 0 <= t + o < len(seq):
+                    est.append(cache.T_s_t[t, j] if cache.valid[t, j] else None)
+                    gt.append(relative_pose(P[t + o], P[t]).numpy())
+    st = evaluate_poses(est, np.stack(gt))
+    return {"pairs": st.n_pairs, "ok_%": 100 * st.ok_rate, "success_%": 100 * st.success_rate,
+            "rot_median_deg": st.rot_median_deg, "trans_median_cm": 100 * st.trans_median_m}
+
+
+def _prediction_figure(val_dir: Path, predictors: dict, index: int = 4):
+    seq = io.read_sequence(val_dir)
+    f = seq.frame(min(index, len(seq) - 1))
+    lo, hi = viz.depth_range(f.gt)
+    panels = [("rgb", f.rgb), ("sparse input", viz.overlay_sparse(f.rgb, f.sparse, lo, hi))]
+    for name, pred in predictors.items():
+        panels.append((name, pred(f.rgb, f.sparse, seq.K)))
+    panels.append(("ground truth", f.gt))
+    return viz.depth_panels(panels, vmin=lo, vmax=hi, ncols=len(panels), panel_width=2.4)
+
+
+def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int = DEMO_TRAIN_STEPS) -> dict:
+    """Run every stage end to end; returns the metrics written to ``out/metrics.json``."""
+    from .train import CPU_RECIPE, ModelPredictor, Trainer, load_config
+
     out = Path(out)
     t_start = time.perf_counter()
     data = out / "data"
-    _log(progress, f"[1/5] synthesising {DEMO_SEQUENCES} sequences x {DEMO_FRAMES} frames "
-                   f"({DEMO_SIZE[0]}x{DEMO_SIZE[1]}) into {data}")
     w, h = DEMO_SIZE
+    _log(progress, f"[1/7] synthesising {DEMO_SEQUENCES} training + {DEMO_VAL_SEQUENCES} held-out sequences "
+                   f"({DEMO_FRAMES} frames, {w}x{h}) into {data}")
     t0 = time.perf_counter()
-    paths = synthetic.write_synthetic_dataset(data, DEMO_SEQUENCES, seed=seed, frames=DEMO_FRAMES, width=w, height=h)
+    train_paths = synthetic.write_synthetic_dataset(data / "train", DEMO_SEQUENCES, seed=seed, frames=DEMO_FRAMES,
+                                                    width=w, height=h)
+    val_paths = synthetic.write_synthetic_dataset(data / "val", DEMO_VAL_SEQUENCES, seed=seed + 1000,
+                                                  frames=DEMO_FRAMES, width=w, height=h)
     synth_s = time.perf_counter() - t0
 
-    _log(progress, "[2/5] reading the sequence folders back and measuring the LiDAR input")
+    _log(progress, "[2/7] reading the sequence folders back and measuring the LiDAR input")
     rows = []
-    for p in paths:
+    for p in train_paths + val_paths:
         seq = io.read_sequence(p)
         meta = json.loads((p / "meta.json").read_text())
-        row = {"sequence": p.name, **sequence_stats(seq),
-               "render_ms_per_frame": 1000 * meta["render_seconds"] / len(seq)}
-        rows.append(row)
+        rows.append({"sequence": f"{p.parent.name}/{p.name}", **sequence_stats(seq),
+                     "render_ms_per_frame": 1000 * meta["render_seconds"] / len(seq)})
 
-    _log(progress, "[3/5] photometric check of the ground truth (warp t+1 into t with gt depth and pose)")
-    for row, p in zip(rows, paths):
+    _log(progress, "[3/7] photometric check of the ground truth (warp t+1 into t with gt depth and pose)")
+    for row, p in zip(rows, train_paths + val_paths):
         row.update(photometric_check(io.read_sequence(p)))
 
-    _log(progress, "[4/5] classical baselines on the held-out synthetic sequences")
+    _log(progress, "[4/7] relative poses: XFeat keypoints + PnP-RANSAC on the sparse depth (cached)")
+    t0 = time.perf_counter()
+    poses = {**_pose_stage(train_paths, progress), "seconds": time.perf_counter() - t0}
+
+    _log(progress, f"[5/7] self-supervised training of SelfDeco 2es-1dp on the CPU ({train_steps} steps, PnP poses)")
+    run = out / "run"
+    cfg = load_config(None, data=str(data / "train"), out=str(run), steps=train_steps, pose="pnp", seed=seed,
+                      checkpoint_every=10**9, progress=progress, **CPU_RECIPE)
+    t0 = time.perf_counter()
+    trainer = Trainer(cfg)
+    trainer.fit()
+    train_s = time.perf_counter() - t0
+
+    _log(progress, "[6/7] evaluation on the held-out sequences: the trained model and the classical baselines")
+    predictors = {"SelfDeco (self-supervised)": ModelPredictor(run / "checkpoint.pt"),
+                  "nearest fill": make_predictor(baseline="nn"),
+                  "IP-Basic": make_predictor(baseline="ipbasic", max_depth=synthetic.DEFAULT_MAX_DEPTH)}
     evals = []
-    for name in ("nn", "ipbasic"):
-        res = evaluate_folder(data, make_predictor(baseline=name, max_depth=synthetic.DEFAULT_MAX_DEPTH), show_progress=False)
+    for name, pred in predictors.items():
+        res = evaluate_folder(data / "val", pred, show_progress=False)
         evals.append({"method": name, **{k: res["mean"][k] for k in ("rmse", "mae", "abs_rel", "delta1")}})
 
-    _log(progress, "[5/5] figures")
-    figs = []
-    for p in paths:
-        figs.append(viz.save_figure(_frames_figure(io.read_sequence(p)), out / "figures" / f"{p.name}_inputs.png"))
+    _log(progress, "[7/7] figures")
+    figs = [viz.save_figure(_frames_figure(io.read_sequence(p)), out / "figures" / f"{p.parent.name}_{p.name}_inputs.png")
+            for p in train_paths[:1] + val_paths[:1]]
+    figs.append(viz.save_figure(_prediction_figure(val_paths[0], predictors), out / "figures" / "prediction_vs_baselines.png"))
+    figs.append(viz.save_figure(viz.training_curves(run / "log.csv"), out / "figures" / "training_curves.png"))
 
-    metrics = {"sequences": rows, "evaluation": evals, "synth_seconds": synth_s,
-               "total_seconds": time.perf_counter() - t_start, "figures": [str(f.relative_to(out)) for f in figs]}
+    metrics = {"sequences": rows, "poses": poses, "training": {"steps": trainer.step, "seconds": train_s,
+               "images_per_s": trainer.step * cfg.batch_size / max(train_s, 1e-9)}, "evaluation": evals,
+               "synth_seconds": synth_s, "total_seconds": time.perf_counter() - t_start,
+               "figures": [str(f.relative_to(out)) for f in figs]}
     with io.atomic_write(out / "metrics.json") as tmp:
         tmp.write_text(json.dumps(metrics, indent=2))
     md = ["# selfdeco_lite demo", "", "## Synthetic sequences and their LiDAR input", "", _table(rows), "",
           "`photo_*`: mean photometric error (0.85 SSIM + 0.15 L1) of frame t+1 warped into t with the",
           "ground-truth depth and pose, without warping, and with a constant 1 m depth.", "",
-          "## Depth completion (metres, mean over images)", "", _table(evals), "",
-          f"Total time: {metrics['total_seconds']:.1f} s.", ""]
+          "## Relative poses (XFeat + PnP-RANSAC, training sequences, against poses.txt)", "", _table([poses]), "",
+          f"## Training: {trainer.step} steps in {train_s:.0f} s on the CPU", "",
+          "## Depth completion on the held-out sequences (metres, delta1 in %, mean over images)", "",
+          _table(evals), "", f"Total time: {metrics['total_seconds']:.1f} s.", ""]
     md += [f"![{f}]({f})" for f in metrics["figures"]]
     with io.atomic_write(out / "metrics.md") as tmp:
         tmp.write_text("\n".join(md) + "\n")
-    _log(progress, _table(rows))
+    _log(progress, _table([poses]))
     _log(progress, _table(evals))
     _log(progress, f"wrote {out / 'metrics.md'} and {len(figs)} figures in {metrics['total_seconds']:.1f} s")
     return metrics

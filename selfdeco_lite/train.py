@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from . import io
 from .data import AugmentConfig, SequenceDataset, collate
 
-__all__ = ["TrainConfig", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
+__all__ = ["CPU_RECIPE", "TrainConfig", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
            "load_checkpoint", "build_model", "load_model", "ModelPredictor", "load_predictor"]
 
 
@@ -66,6 +66,7 @@ class TrainConfig:
     width: float = 1.0
     min_depth: float = 0.1
     max_depth: float = 10.0
+    init_depth: float | None = None  # start the output at this depth (beyond the paper; CPU recipe: 3 m)
     imagenet_weights: str | None = None
     size: tuple[int, int] | None = None  # (W, H) training size; None: stored size
     offsets: tuple[int, ...] = (-1, 1)
@@ -103,6 +104,14 @@ class TrainConfig:
             raise ValueError("batch_size, steps and epochs must be positive")
         if not self.data:
             raise ValueError("data: a folder of sequence folders is required")
+
+
+CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
+                        lr_halve_every=400, init_depth=3.0, offsets=(-1, 1), log_every=10)
+"""A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
+``benchmarks/train_bench.py``: a quarter-width ResNet18 at the stored image size, a 10x larger learning
+rate halved every 400 steps, and the output starting at 3 m (a typical indoor depth) instead of the
+sigmoid midpoint (0.2 m). The paper's recipe (the :class:`TrainConfig` defaults) stays the one for GPUs."""
 
 
 def load_config(path: str | Path | None = None, **overrides) -> TrainConfig:
@@ -170,7 +179,7 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
     from .model import SelfDeco, load_imagenet_weights
 
     model = SelfDeco(variant=cfg.variant, encoder=cfg.encoder, min_depth=cfg.min_depth, max_depth=cfg.max_depth,
-                     width=cfg.width)
+                     width=cfg.width, init_depth=cfg.init_depth)
     if cfg.imagenet_weights:
         load_imagenet_weights(model, cfg.imagenet_weights)
     return model
