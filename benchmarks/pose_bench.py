@@ -3,6 +3,7 @@
     python benchmarks/pose_bench.py                              # 3 sequences x 20 frames, 3 sizes
     python benchmarks/pose_bench.py --sizes 320x240 --methods xfeat sift
     python benchmarks/pose_bench.py --r2d2-weights PATH/r2d2_WASF_N16.pt
+    python benchmarks/pose_bench.py --quick                      # 1 sequence x 10 frames per size
 
 Renders ``--sequences`` synthetic sequence folders per image size into a temporary directory
 (``sd.synthetic.write_synthetic_dataset``), reads them back like user data, and estimates ``T_s_t``
@@ -16,7 +17,9 @@ for every adjacent pair (offsets -1 and +1) with each method. Prints one table p
   detections plus matching and PnP (measured separately: each frame is detected once here).
 
 R2D2 runs when its weights are found (``--r2d2-weights`` or ``../shared/weights/r2d2/``). Timings
-depend on the machine and its load; the thread count is printed with the table.
+depend on the machine and its load; the thread count is printed with the table. The full run took
+15 minutes on 2 shared CPU cores (rendering 640x480 frames and R2D2 at 640x480, about 5 s per image,
+dominate); ``--quick`` or ``--methods xfeat sift orb`` cut that down.
 """
 
 from __future__ import annotations
@@ -82,7 +85,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--r2d2-weights", type=Path, default=DEFAULT_R2D2)
+    ap.add_argument("--quick", action="store_true", help="1 sequence x 10 frames per size")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.sequences, args.frames = 1, 10
     methods = list(args.methods)
     if "r2d2" in methods and not args.r2d2_weights.is_file():
         print(f"r2d2 skipped: no weights at {args.r2d2_weights} (python data_scripts/download_r2d2.py)")
