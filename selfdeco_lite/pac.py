@@ -28,7 +28,6 @@ compares the guidance at the window centre with the guidance at input pixel
 from __future__ import annotations
 
 import contextlib
-import math
 
 import torch
 import torch.nn.functional as F
@@ -353,11 +352,9 @@ class PacConv2d(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """``nn.Conv2d``'s initialisation: Kaiming-uniform(a=sqrt 5) weights, U(+-1/sqrt(fan_in)) bias."""
-        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
-        if self.bias is not None:
-            bound = 1.0 / math.sqrt(self.in_ch * self.kernel_size ** 2)
-            nn.init.uniform_(self.bias, -bound, bound)
+        from .sparse_conv import conv_reset_parameters
+
+        conv_reset_parameters(self.weight, self.bias)
 
     def forward(self, x: Tensor, guide: Tensor) -> Tensor:
         return pac_conv2d(x, guide, self.weight, self.bias, self.dilation, self.padding)

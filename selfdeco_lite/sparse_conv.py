@@ -71,6 +71,18 @@ def sparse_conv2d(x: Tensor, mask: Tensor, weight: Tensor, bias: Tensor | None =
     return y, mask_out
 
 
+
+def conv_reset_parameters(weight: Tensor, bias: Tensor | None) -> None:
+    """``nn.Conv2d``'s initialisation: Kaiming-uniform(a=sqrt 5) weights, U(+-1/sqrt(fan_in)) bias.
+
+    ``weight`` is (out, in, k, k); shared by :class:`SparseConv2d` and :class:`selfdeco_lite.pac.PacConv2d`.
+    """
+    with torch.no_grad():
+        nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
+        if bias is not None:
+            bound = 1.0 / math.sqrt(weight[0].numel())
+            nn.init.uniform_(bias, -bound, bound)
+
 class SparseConv2d(nn.Module):
     """Sparse convolution layer: ``forward(x, mask) -> (y, mask_out)``; see :func:`sparse_conv2d`.
 
@@ -99,11 +111,7 @@ class SparseConv2d(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """``nn.Conv2d``'s initialisation: Kaiming-uniform(a=sqrt 5) weights, U(+-1/sqrt(fan_in)) bias."""
-        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
-        if self.bias is not None:
-            bound = 1.0 / math.sqrt(self.in_ch * self.kernel_size ** 2)
-            nn.init.uniform_(self.bias, -bound, bound)
+        conv_reset_parameters(self.weight, self.bias)
 
     def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         return sparse_conv2d(x, mask, self.weight, self.bias, self.stride, self.padding, self.normalize, self.eps)
