@@ -182,10 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None, help="raw: convert at most N frames per drive")
     p.add_argument("--mirror", default=None, metavar="URL",
                    help=f"base URL replacing {S3} (a mirror, or file:///path for archives you already have)")
-    p.add_argument("--dry-run", action="store_true", help="list what would be fetched and where, then stop")
-    p.add_argument("--yes", action="store_true", help="do not ask before large downloads")
-    p.add_argument("--delete-archives", action="store_true", help="delete each archive once extracted")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    dl.add_common_arguments(p, "each archive")
     return p
 
 

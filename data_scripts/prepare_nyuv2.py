@@ -141,10 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror", default=None, metavar="URL",
                    help="labeled: a base URL (or file:///dir) holding nyu_depth_v2_labeled.mat and splits.mat")
     p.add_argument("--mirror-hdf5", default=None, metavar="URL", help="sequences: another URL for nyudepthv2.tar.gz")
-    p.add_argument("--dry-run", action="store_true", help="list what would be fetched and where, then stop")
-    p.add_argument("--yes", action="store_true", help="do not ask before large downloads")
-    p.add_argument("--delete-archives", action="store_true", help="delete the archive once extracted")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    dl.add_common_arguments(p, "the archive")
     return p
 
 

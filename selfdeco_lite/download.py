@@ -35,7 +35,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 __all__ = ["Resource", "human_size", "progress_enabled", "progress", "free_space", "check_disk_space",
            "print_plan", "confirm", "file_digest", "verify_file", "download", "archive_members",
-           "check_member_names", "safe_extract", "extract_once", "iter_files"]
+           "check_member_names", "safe_extract", "extract_once", "iter_files", "add_common_arguments"]
 
 USER_AGENT = "selfdeco_lite-data-scripts/0.1 (+urllib)"
 
@@ -451,3 +451,11 @@ def extract_once(archive: str | os.PathLike, dest: str | os.PathLike, show_progr
 def iter_files(root: str | os.PathLike, suffix: str) -> Iterator[Path]:
     """Sorted files under ``root`` ending with ``suffix`` (used for the expected-count checks)."""
     return iter(sorted(p for p in Path(root).rglob(f"*{suffix}") if p.is_file()))
+
+
+def add_common_arguments(parser, archives: str = "each archive") -> None:
+    """The flags every data script shares: ``--dry-run``, ``--yes``, ``--delete-archives``, ``--quiet``."""
+    parser.add_argument("--dry-run", action="store_true", help="list what would be fetched and where, then stop")
+    parser.add_argument("--yes", action="store_true", help="do not ask before large downloads")
+    parser.add_argument("--delete-archives", action="store_true", help=f"delete {archives} once extracted")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")

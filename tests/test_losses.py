@@ -19,15 +19,6 @@ from selfdeco_lite.losses import (
 from selfdeco_lite.warp import inverse_warp
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one torch thread is faster and immune to a busy machine; restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # ----------------------------------------------------------------------------- NumPy references
 
 

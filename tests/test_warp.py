@@ -14,15 +14,6 @@ from selfdeco_lite.warp import inverse_warp, pixels_to_grid
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one torch thread is faster and immune to a busy machine; restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _K(b: int, dtype=torch.float32, device="cpu") -> torch.Tensor:
     """Per-batch intrinsics that differ between batch elements."""
     K = torch.zeros(b, 3, 3, dtype=dtype, device=device)
