@@ -11,14 +11,17 @@ For each case (B, C, H, W, Cg) -- input and output C channels, Cg guidance chann
    weight gradient sums ~1e5 terms); the script stops if they do not. The column "max diff / max"
    is the worst ``max |fast - unfold| / max |unfold|`` over the five tensors.
 2. **Time** of one forward + backward: median (and minimum) wall-clock over ``--repeats`` runs after a
-   warm-up, the two methods interleaved so that load changes hit both alike.
+   warm-up, the two methods interleaved so that load changes hit both alike. "GEMM floor" is the time
+   of the three float32 matrix products that both methods must do (``W U``, ``gy U^T``, ``W^T gy``),
+   alone, unchunked or in cache-warm chunks, whichever is faster; "bound" = unfold / floor is about
+   the largest speed-up any implementation doing those products can reach (at batch 1 the unfold
+   formulation's tensors stay in cache, it comes close to the floor, and the bound falls near 4x).
 3. **Peak memory** of one forward + backward above what was allocated before it (the inputs):
    on CPU the peak of the bytes held by torch's allocator, obtained by replaying the allocation and
    free events of the torch profiler (``profile_memory=True``) in time order -- ``tracemalloc`` does
    not see torch tensors. As a cross-check (``--rss``), each method also runs once in a fresh
    subprocess that reports its peak resident set size (``VmHWM``, reset before the run) minus its RSS
-   before the run,
-   which also counts allocator caching and fragmentation. On CUDA: ``torch.cuda.max_memory_allocated``.
+   before the run, which also counts allocator caching and fragmentation. On CUDA: ``torch.cuda.max_memory_allocated``.
 
 The machine this runs on may be shared: read the times as indications and rerun on a quiet machine.
 With all threads in use and another process on the cores, every parallel region waits for a
@@ -38,10 +41,12 @@ import time
 
 import torch
 
-from selfdeco_lite.pac import pac_conv2d, pac_conv2d_unfold
+from selfdeco_lite.pac import default_chunk, pac_conv2d, pac_conv2d_unfold
 
 METHODS = {"fast": pac_conv2d, "unfold": pac_conv2d_unfold}
-DEFAULT_CASES = [(4, 64, 48, 64, 16), (1, 32, 88, 304, 16), (1, 64, 88, 304, 16), (4, 64, 88, 304, 16)]
+# The issue's case; KITTI-like: the 1/4-scale PAC of the network (64 depth channels) for the paper's KITTI input
+# 1024x320 and for the usual 1216x352 crop, at batch 4 (a quarter of the paper's batch of 16), and at batch 1.
+DEFAULT_CASES = [(4, 64, 48, 64, 16), (4, 64, 80, 256, 16), (4, 64, 88, 304, 16), (1, 64, 88, 304, 16)]
 
 
 def make_inputs(case, device, seed=0):
@@ -95,6 +100,33 @@ def time_methods(case, device, repeats):
             sync(device)
             times[name].append(time.perf_counter() - t0)
     return {n: (statistics.median(v), min(v)) for n, v in times.items()}
+
+
+def gemm_floor(case, device, repeats):
+    """A lower estimate of the float32 matrix-product time of one PAC forward+backward.
+
+    Both methods compute ``y = W U``, ``dW = gy U^T`` and ``V = W^T gy`` with ``U`` (C*k*k, B*H*W). Timed
+    alone, unchunked and in chunks of :func:`default_chunk` columns with cache-warm operands (one chunk's
+    operands reused, time scaled by the number of chunks); the faster of the two is reported. No
+    implementation that does these products can be much faster, so ``unfold / floor`` bounds the speed-up.
+    """
+    b, c, h, w, _ = case
+    n = b * h * w
+    best = float("inf")
+    for m in sorted({min(n, default_chunk(c, 3, device)), n}):
+        g = torch.Generator().manual_seed(0)
+        wt, u, gy = (torch.randn(*s, generator=g).to(device) for s in ((c, 9 * c), (9 * c, m), (c, m)))
+        prods = (lambda: wt @ u, lambda: gy @ u.t(), lambda: wt.t() @ gy)
+        times = []
+        for _ in range(repeats):
+            sync(device)
+            t0 = time.perf_counter()
+            for prod in prods:
+                prod()
+            sync(device)
+            times.append(time.perf_counter() - t0)
+        best = min(best, statistics.median(times) * n / m)
+    return best
 
 
 def peak_bytes_profiler(fn, args):
@@ -168,16 +200,19 @@ def main(argv=None) -> int:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {a.threads} threads"
     print(f"# PAC forward+backward, 3x3 kernel, float32, {name}, torch {torch.__version__}")
     print("| case (B, C, H, W, Cg) | max diff / max | fast ms (median/min) | unfold ms (median/min) | speed-up "
-          "| fast MiB | unfold MiB | memory ratio |" + (" RSS fast / unfold MiB |" if a.rss else ""))
-    print("|---|---|---|---|---|---|---|---|" + ("---|" if a.rss else ""))
+          "| GEMM floor ms | bound | fast MiB | unfold MiB | memory ratio |"
+          + (" RSS fast / unfold MiB |" if a.rss else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|" if a.rss else ""))
     for case in cases:
         worst = check_equal(case, device)
         t = time_methods(case, device, a.repeats)
+        floor = gemm_floor(case, device, a.repeats)
         args = make_inputs(case, device)
         peak = peak_bytes_cuda if device.type == "cuda" else peak_bytes_profiler
         mem = {n: peak(fn, args) / 2 ** 20 for n, fn in METHODS.items()}
         row = (f"| {case} | {worst:.1e} | {t['fast'][0] * 1e3:.1f} / {t['fast'][1] * 1e3:.1f} "
                f"| {t['unfold'][0] * 1e3:.1f} / {t['unfold'][1] * 1e3:.1f} | {t['unfold'][0] / t['fast'][0]:.2f}x "
+               f"| {floor * 1e3:.1f} | {t['unfold'][0] / floor:.1f}x "
                f"| {mem['fast']:.1f} | {mem['unfold']:.1f} | {mem['fast'] / mem['unfold']:.2f} |")
         if a.rss and device.type == "cpu":
             rss = {n: peak_bytes_rss(n, case, a.threads) / 2 ** 20 for n in METHODS}

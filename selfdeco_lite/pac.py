@@ -9,11 +9,14 @@ Implementation. pacnet unfolds ``x`` into a (B, Cin*k*k, H*W) tensor (``k*k`` ti
 autograd keeps it, the unfolded guidance and their products for backward. :func:`pac_conv2d` never
 holds more than a bounded chunk of it: the padded images are laid side by side as the columns of a
 (C, L) matrix, where every filter tap ``o = (a, b)`` is a column shift, so the unfolded input of ``m``
-output columns is a strided *view*. Per chunk it computes the kernel maps ``K_o`` (k*k single
-channels), builds ``U = K_o * x_o`` (k*k*Cin, m) in a reused buffer and accumulates ``W U`` with one
-matrix product. A custom :class:`torch.autograd.Function` saves only ``x``, ``guide`` (padded),
-``weight`` and the (k*k, L) kernel maps, and rebuilds ``U`` chunk by chunk in backward (two more
-matrix products: ``dW = gy U^T``, ``V = W^T gy``). Memory is O(input + chunk), not O(k*k input).
+output columns is a strided *view*. The kernel maps ``K_o`` (k*k single channels) are computed once,
+one tap at a time; per chunk it builds ``U = K_o * x_o`` (k*k*Cin, m) in a reused buffer and computes
+``W U`` with one matrix product. A custom :class:`torch.autograd.Function` saves only ``x``, ``guide``
+(padded), ``weight`` and the (k*k, L) kernel maps, and rebuilds ``U`` chunk by chunk in backward (two
+more matrix products: ``dW = gy U^T``, ``V = W^T gy``); the guidance gradient is assembled after the
+loop from the (k*k, L) maps ``s_o = K_o dL/dK_o``. Memory is O(input + chunk), not O(k*k input).
+Both this and the unfold formulation do the same three float32 matrix products; they are the floor
+``benchmarks/pac_bench.py`` reports next to the timings.
 :func:`pac_conv2d_unfold` is the direct unfold/einsum formulation (pacnet's ``native_impl``), kept as
 the reference for tests and ``benchmarks/pac_bench.py``.
 
@@ -120,9 +123,20 @@ def _flatten_padded(t: Tensor, padding: int, tail: int) -> Tensor:
     """
     b, c, h, w = t.shape
     hp, wp = h + 2 * padding, w + 2 * padding
-    flat = t.new_zeros(c, b * hp * wp + tail)
-    flat[:, :b * hp * wp].view(c, b, hp, wp)[:, :, padding:padding + h, padding:padding + w] = t.transpose(0, 1)
+    flat = t.new_empty(c, b * hp * wp + tail)
+    grid = flat[:, :b * hp * wp].view(c, b, hp, wp)
+    grid[:, :, padding:padding + h, padding:padding + w] = t.transpose(0, 1)
+    _zero_border(grid, padding, padding, padding, padding)
+    flat[:, b * hp * wp:].zero_()
     return flat
+
+
+def _zero_border(grid: Tensor, top: int, bottom: int, left: int, right: int) -> None:
+    """Zero the outer rows/columns of a (..., Hp, Wp) grid in place (cheaper than zeroing it all first)."""
+    hp, wp = grid.shape[-2:]
+    for rows in (grid[..., :top, :], grid[..., hp - bottom:, :], grid[..., :, :left], grid[..., :, wp - right:]):
+        if rows.numel():
+            rows.zero_()
 
 
 def _unflatten(flat: Tensor, b: int, hp: int, wp: int, top: int, h: int, w: int) -> Tensor:
@@ -155,6 +169,43 @@ def _no_autocast(device: torch.device):
     return contextlib.nullcontext()
 
 
+def _tap_offsets(k: int, dilation: int, wp: int) -> list[int]:
+    """Column offset of tap ``o = a k + b`` in the padded-flat layout: ``(a Wp + b) d``."""
+    return [(a * wp + b) * dilation for a in range(k) for b in range(k)]
+
+
+def _kernel_maps(gf: Tensor, k: int, dilation: int, wp: int, half: int, n: int) -> Tensor:
+    """(k*k, n) Gaussian kernel maps ``K_o(i) = exp(-0.5 ||f_i - f_{i+o}||^2)`` of all output columns.
+
+    One pass per tap over the whole padded-flat guide ``gf`` (Cg, T); the work buffer is one guide.
+    """
+    centre = gf[:, half * (wp + 1):half * (wp + 1) + n]
+    diff = gf.new_empty(gf.shape[0], n)
+    kernels = gf.new_empty(k * k, n)
+    for o, off in enumerate(_tap_offsets(k, dilation, wp)):
+        torch.sum(torch.sub(gf[:, off:off + n], centre, out=diff).square_(), dim=0, out=kernels[o])
+    return kernels.mul_(-0.5).exp_()
+
+
+def _guide_grad(gf: Tensor, s_all: Tensor, offs: list[int], off_c: int, n: int) -> Tensor:
+    """Gradient w.r.t. the padded-flat guide from ``s_o = K_o dL/dK_o`` (k*k, n).
+
+    ``dK_o/df_i = -K_o (f_i - f_j) = -dK_o/df_j`` for the window centre ``i`` and tap ``j = i + o``, so
+    ``dL/df_i += s_o (f_j - f_i)`` and ``dL/df_j -= s_o (f_j - f_i)``; one pass per tap.
+    """
+    grad = torch.zeros_like(gf)
+    diff = gf.new_empty(gf.shape[0], n)
+    centre, grad_c = gf[:, off_c:off_c + n], grad[:, off_c:off_c + n]
+    for o, off in enumerate(offs):
+        if off == off_c:
+            continue  # f_j = f_i: no gradient
+        torch.sub(gf[:, off:off + n], centre, out=diff)
+        s_o = s_all[o:o + 1]
+        grad_c.addcmul_(diff, s_o)
+        grad[:, off:off + n].addcmul_(diff, s_o, value=-1.0)
+    return grad
+
+
 class _PacConv2dFunction(torch.autograd.Function):
     """Chunked PAC on a flat channel-first layout; one GEMM per chunk and pass (forward, dW, dx).
 
@@ -165,7 +216,9 @@ class _PacConv2dFunction(torch.autograd.Function):
     chunks of ``m``: the K-scaled unfolded input of one chunk, ``U = K_o * x_o`` of shape
     (k*k*Cin, m), is built in a reused buffer and contracted with ``W`` (Cout, k*k*Cin) in one GEMM.
     Saved for backward: the padded-flat ``x`` and ``guide`` (the same data as ``x``, ``guide``),
-    ``weight`` and the (k*k, L) kernel maps; ``U`` is rebuilt chunk by chunk in backward.
+    ``weight`` and the (k*k, L) kernel maps; ``U`` is rebuilt chunk by chunk in backward, where
+    ``dW += gy U^T``, ``V = W^T gy`` (``V_o = dL/dU_o``), ``dL/dx_o += K_o V_o`` (scattered to the
+    shifted columns) and ``s_o = sum_c U_o V_o = K_o dL/dK_o`` (kept for all columns, (k*k, L)).
     """
 
     @staticmethod
@@ -186,24 +239,20 @@ class _PacConv2dFunction(torch.autograd.Function):
         b, c_in, h, w = x.shape
         c_out, _, k, _ = weight.shape
         hp, wp = h + 2 * padding, w + 2 * padding
-        n, tail, off_c = b * hp * wp, 2 * half * (wp + 1), half * (wp + 1)
+        n, tail = b * hp * wp, 2 * half * (wp + 1)
         xf, gf = _flatten_padded(x, padding, tail), _flatten_padded(guide, padding, tail)
+        kernels = _kernel_maps(gf, k, dilation, wp, half, n)  # (k*k, n), computed once for all chunks
         w_flat = weight.permute(0, 2, 3, 1).reshape(c_out, k * k * c_in)  # column (a*k + b)*Cin + c
-        y = x.new_zeros(c_out, n) if bias is None else bias.view(c_out, 1).expand(c_out, n).clone()
-        kernels = x.new_empty(k, k, 1, n)
-        m0 = min(chunk, n)  # work buffers, reused by every chunk (fresh large allocations are slow on CPU)
-        c_g = guide.shape[1]
-        ubuf, dbuf = x.new_empty(k * k * c_in * m0), x.new_empty(k * k * c_g * m0)
+        y = x.new_empty(c_out, n)
+        ubuf = x.new_empty(k * k * c_in * min(chunk, n))  # reused by every chunk (large allocations are slow)
         for c0 in range(0, n, chunk):
             m = min(chunk, n - c0)
-            kc = kernels[..., c0:c0 + m]
-            d2 = dbuf[:k * k * c_g * m].view(k, k, c_g, m)
-            torch.sub(_taps_view(gf, k, dilation, wp, c0, m), gf[:, off_c + c0:off_c + c0 + m], out=d2)
-            torch.sum(d2.square_(), dim=2, keepdim=True, out=kc)  # ||f_i - f_j||^2
-            kc.mul_(-0.5).exp_()
             u = ubuf[:k * k * c_in * m].view(k, k, c_in, m)
-            torch.mul(_taps_view(xf, k, dilation, wp, c0, m), kc, out=u)
-            y[:, c0:c0 + m].addmm_(w_flat, u.view(k * k * c_in, m))
+            torch.mul(_taps_view(xf, k, dilation, wp, c0, m), kernels[:, c0:c0 + m].view(k, k, 1, m), out=u)
+            if bias is None:  # y = W U (+ b)
+                torch.mm(w_flat, u.view(k * k * c_in, m), out=y[:, c0:c0 + m])
+            else:
+                torch.addmm(bias.view(c_out, 1), w_flat, u.view(k * k * c_in, m), out=y[:, c0:c0 + m])
         ctx.save_for_backward(xf, gf, weight, kernels)
         ctx.conf = (b, h, w, dilation, padding, half, bias is not None, chunk)
         return y.view(c_out, b, hp, wp)[:, :, :hp - 2 * half, :wp - 2 * half].transpose(0, 1).contiguous()
@@ -216,24 +265,23 @@ class _PacConv2dFunction(torch.autograd.Function):
         need_x, need_g, need_w, need_b = ctx.needs_input_grad[:4]
         c_out, c_in, k, _ = weight.shape
         hp, wp = h + 2 * padding, w + 2 * padding
-        n, off_c = b * hp * wp, half * (wp + 1)
-        offs = [(a * wp + bb) * dilation for a in range(k) for bb in range(k)]  # tap o = a k + b
-        gy = grad_y.new_zeros(c_out, b, hp, wp)  # zero on the dropped rows/columns: they add nothing
+        n = b * hp * wp
+        offs = _tap_offsets(k, dilation, wp)
+        gy = grad_y.new_empty(c_out, b, hp, wp)  # zero on the dropped rows/columns: they add nothing
         gy[:, :, :hp - 2 * half, :wp - 2 * half] = grad_y.transpose(0, 1)
+        _zero_border(gy, 0, 2 * half, 0, 2 * half)
         gy = gy.view(c_out, n)
         w_flat = weight.permute(0, 2, 3, 1).reshape(c_out, k * k * c_in)
         grad_b = gy.sum(1) if (need_b and has_bias) else None
         grad_wf = weight.new_zeros(c_out, k * k * c_in) if need_w else None
         grad_xf = torch.zeros_like(xf) if need_x else None
-        grad_gf = torch.zeros_like(gf) if need_g else None
-        m0, c_g = min(chunk, n), gf.shape[0]
+        s_all = kernels.new_empty(k * k, n) if need_g else None  # s_o = K_o dL/dK_o, for the guide (after the loop)
+        m0 = min(chunk, n)
         ubuf = xf.new_empty(k * k * c_in * m0) if (need_w or need_g) else None
         vbuf = xf.new_empty(k * k * c_in * m0) if (need_x or need_g) else None
-        if need_g:
-            sbuf, tbuf, t_sum = xf.new_empty(k * k * m0), xf.new_empty(k * k * c_g * m0), xf.new_empty(c_g * m0)
         for c0 in range(0, n, chunk if (need_x or need_g or need_w) else n + 1):
             m = min(chunk, n - c0)
-            g, kc = gy[:, c0:c0 + m], kernels[..., c0:c0 + m]
+            g, kc = gy[:, c0:c0 + m], kernels[:, c0:c0 + m].view(k, k, 1, m)
             if need_w or need_g:  # rebuild U = K_o * x_o for this chunk
                 u = ubuf[:k * k * c_in * m].view(k, k, c_in, m)
                 torch.mul(_taps_view(xf, k, dilation, wp, c0, m), kc, out=u)
@@ -246,17 +294,11 @@ class _PacConv2dFunction(torch.autograd.Function):
             if need_x:  # U_o = K_o x_o  ->  dL/dx_o += K_o v_o (scattered back to the shifted columns)
                 for off, v_o, k_o in zip(offs, v.view(k * k, c_in, m).unbind(0), kc.view(k * k, 1, m).unbind(0)):
                     grad_xf[:, c0 + off:c0 + off + m].addcmul_(v_o, k_o)
-            if need_g:  # s_o = K_o dL/dK_o = sum_c v_c U_c;  dK_o/df_i = -K_o (f_i - f_j) = -dK_o/df_j
-                s = sbuf[:k * k * m].view(k, k, 1, m)
-                torch.sum(u.mul_(v), dim=2, keepdim=True, out=s)
-                t = tbuf[:k * k * c_g * m].view(k, k, c_g, m)
-                torch.sub(_taps_view(gf, k, dilation, wp, c0, m), gf[:, off_c + c0:off_c + c0 + m], out=t).mul_(s)
-                ts = t_sum[:c_g * m].view(c_g, m)
-                grad_gf[:, off_c + c0:off_c + c0 + m].add_(torch.sum(t, dim=(0, 1), out=ts))  # f_i: sum_o t_o
-                for off, t_o in zip(offs, t.view(k * k, c_g, m).unbind(0)):
-                    grad_gf[:, c0 + off:c0 + off + m].sub_(t_o)  # f_j: -t_o,  t_o = s_o (f_j - f_i)
+            if need_g:  # s_o = K_o dL/dK_o = sum_c v_c U_c
+                torch.sum(u.mul_(v), dim=2, keepdim=True, out=s_all[:, c0:c0 + m].view(k, k, 1, m))
         grad_x = _unflatten(grad_xf, b, hp, wp, padding, h, w) if need_x else None
-        grad_g = _unflatten(grad_gf, b, hp, wp, padding, h, w) if need_g else None
+        grad_g = _unflatten(_guide_grad(gf, s_all, offs, half * (wp + 1), n), b, hp, wp, padding, h, w) \
+            if need_g else None
         grad_w = grad_wf.view(c_out, k, k, c_in).permute(0, 3, 1, 2).contiguous() if need_w else None
         return grad_x, grad_g, grad_w, grad_b, None, None, None, None
 
