@@ -37,7 +37,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-__all__ = ["PacConv2d", "pac_conv2d", "pac_conv2d_unfold", "pac_kernel", "pac_output_size", "default_chunk"]
+__all__ = ["PacConv2d", "pac_conv2d", "pac_conv2d_unfold", "pac_kernel", "pac_output_size", "default_chunk",
+           "KERNEL_FLOOR"]
 
 
 # ----------------------------------------------------------------------------- checks and geometry
@@ -115,6 +116,18 @@ def pac_kernel(guide: Tensor, kernel_size: int, dilation: int = 1, padding: int 
 
 # ----------------------------------------------------------------------------- fast path
 
+KERNEL_FLOOR = 1e-20
+"""Kernel values ``K < KERNEL_FLOOR`` are set to exactly 0 by :func:`pac_conv2d`.
+
+Guidance features that differ a lot (``||f_i - f_j||^2 > 175``, common for untrained or unnormalised
+features) give kernel values that underflow to float32 *subnormal* numbers (< 1.2e-38); CPU matrix
+products with subnormal operands are 10x slower or worse (measured: one 256-channel 8x10 PAC of the
+network 28 ms instead of 2.4 ms, the whole 2es-1dp forward 189 ms instead of 88 ms). A neighbour
+weighted by less than 1e-20 changes no float32 result that has any other contribution; the only
+visible difference is an output that would be < 1e-20 times its inputs and is now 0. The gradient
+is consistent (0 where the kernel is 0). :func:`pac_kernel` and :func:`pac_conv2d_unfold` keep the
+exact values (they are the references)."""
+
 
 def _flatten_padded(t: Tensor, padding: int, tail: int) -> Tensor:
     """(B, C, H, W) -> (C, B*Hp*Wp + tail): zero-padded images side by side, then ``tail`` zeros.
@@ -178,13 +191,14 @@ def _kernel_maps(gf: Tensor, k: int, dilation: int, wp: int, half: int, n: int) 
     """(k*k, n) Gaussian kernel maps ``K_o(i) = exp(-0.5 ||f_i - f_{i+o}||^2)`` of all output columns.
 
     One pass per tap over the whole padded-flat guide ``gf`` (Cg, T); the work buffer is one guide.
+    Values below :data:`KERNEL_FLOOR` are set to 0 (see there).
     """
     centre = gf[:, half * (wp + 1):half * (wp + 1) + n]
     diff = gf.new_empty(gf.shape[0], n)
     kernels = gf.new_empty(k * k, n)
     for o, off in enumerate(_tap_offsets(k, dilation, wp)):
         torch.sum(torch.sub(gf[:, off:off + n], centre, out=diff).square_(), dim=0, out=kernels[o])
-    return kernels.mul_(-0.5).exp_()
+    return F.threshold_(kernels.mul_(-0.5).exp_(), KERNEL_FLOOR, 0.0)
 
 
 def _guide_grad(gf: Tensor, s_all: Tensor, offs: list[int], off_c: int, n: int) -> Tensor:
@@ -322,7 +336,8 @@ def pac_conv2d(x: Tensor, guide: Tensor, weight: Tensor, bias: Tensor | None = N
 
         chunk: output columns per chunk (default :func:`default_chunk`); changes speed, not results.
 
-    Under autocast (AMP) the inputs are cast to float32 and the PAC runs in float32.
+    Under autocast (AMP) the inputs are cast to float32 and the PAC runs in float32. Kernel values below
+    :data:`KERNEL_FLOOR` (1e-20) count as 0, which keeps subnormal numbers out of the matrix products.
 
     Memory: forward keeps zero-padded copies of ``x`` and ``guide`` and the k*k single-channel kernel
     maps; the work buffers hold ``k*k*Cin*chunk`` floats. Not twice differentiable.

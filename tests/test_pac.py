@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch.testing import assert_close
 
-from selfdeco_lite.pac import PacConv2d, pac_conv2d, pac_conv2d_unfold, pac_kernel, pac_output_size
+from selfdeco_lite.pac import KERNEL_FLOOR, PacConv2d, pac_conv2d, pac_conv2d_unfold, pac_kernel, pac_output_size
 
 DT = torch.float64
 
@@ -184,6 +184,34 @@ def test_pac_kernel_values():
     want = math.exp(-0.5 * float(((guide[0, :, r, c] - guide[0, :, r - 1, c + 1]) ** 2).sum()))
     assert kern[0, 2, r, c].item() == pytest.approx(want, rel=1e-12)
     assert bool((kern > 0).all() and (kern <= 1).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kernel_floor_keeps_subnormals_out(dtype):
+    """Kernel values below KERNEL_FLOOR count as 0 in the fast path; values above it are kept exactly.
+
+    One 1-channel guide pixel per row differs from its left neighbour by ``d``; x = 1 only there, so
+    the output one pixel to its right is ``W[.., 1, 0] K`` with ``K = exp(-0.5 d^2)`` and nothing else.
+    """
+    x = torch.zeros(1, 1, 3, 4, dtype=dtype)
+    x[0, 0, :, 1] = 1.0
+    weight = torch.ones(1, 1, 3, 3, dtype=dtype)
+    ks = {"tiny (~1e-37, subnormal-prone)": 1e-37, "above the floor": 1e-15}
+    for name, k_want in ks.items():
+        guide = torch.zeros(1, 1, 3, 4, dtype=dtype)
+        guide[0, 0, :, 2:] = math.sqrt(-2 * math.log(k_want))  # ||f_i - f_j||^2 = -2 log K across columns 1|2
+        ref = pac_conv2d_unfold(x, guide, weight)
+        fast = pac_conv2d(x, guide, weight)
+        assert ref[0, 0, 1, 2].item() == pytest.approx(3 * k_want, rel=1e-4), name  # 3 taps of column 1
+        if k_want < KERNEL_FLOOR:
+            assert fast[0, 0, 1, 2].item() == 0.0, name
+            tiny = fast[(fast != 0) & (fast.abs() < torch.finfo(torch.float32).tiny)]
+            assert tiny.numel() == 0, name
+        else:
+            assert fast[0, 0, 1, 2].item() == pytest.approx(3 * k_want, rel=1e-4), name
+        same = (fast - ref).abs() <= 1e-6  # every other pixel: identical up to rounding
+        same[0, 0, :, 2] = True
+        assert bool(same.all()), name
 
 
 def test_module_parameters_like_conv2d():
