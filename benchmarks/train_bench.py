@@ -24,6 +24,7 @@ import torch
 from selfdeco_lite import evaluate, synthetic, train
 from selfdeco_lite.cli import _size
 from selfdeco_lite.data import collate
+from selfdeco_lite.pose import precompute_poses
 
 VARIANTS = ("1e-1d", "2e-1d", "2es-1d", "2es-1dp")
 
@@ -45,7 +46,8 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=120.0, help="training seconds per variant (default 120)")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--size", type=_size, default=None, help="training size WxH (default: the CPU recipe's)")
-    ap.add_argument("--pose", choices=("gt", "pnp"), default="gt", help="relative poses (pnp needs a pose cache)")
+    ap.add_argument("--pose", choices=("gt", "pnp"), default="gt",
+                    help="relative poses: gt, or pnp (XFeat + PnP-RANSAC, cached; computed here for synthesised data)")
     ap.add_argument("--data", type=Path, help="training sequence folders (default: synthesise)")
     ap.add_argument("--val-data", type=Path, help="held-out sequence folders with gt/ (default: synthesise)")
     ap.add_argument("--train-sequences", type=int, default=6)
@@ -58,6 +60,10 @@ def main() -> None:
     if data is None:
         synthetic.write_synthetic_dataset(tmp / "train", args.train_sequences, seed=1000, frames=20)
         data = tmp / "train"
+        if args.pose == "pnp":
+            t0 = time.perf_counter()
+            precompute_poses(data, method="xfeat", offsets=(-1, 1), progress=False)
+            print(f"PnP poses (xfeat) for the training sequences: {time.perf_counter() - t0:.0f} s", flush=True)
     if val is None:
         synthetic.write_synthetic_dataset(tmp / "val", 2, seed=2000, frames=10)
         val = tmp / "val"

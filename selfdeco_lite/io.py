@@ -117,8 +117,9 @@ def read_depth_png(path: str | os.PathLike) -> np.ndarray:
 def write_depth_png(path: str | os.PathLike, depth: np.ndarray) -> None:
     """Write depth (metres) as a uint16 PNG with ``value = round(depth * 256)``.
 
-    Raises ``ValueError`` for non-2-D arrays, NaN/inf, negative values or values above 255.99 m
-    (which uint16 cannot hold) -- never a silently clipped file.
+    Raises ``ValueError`` for non-2-D arrays, NaN/inf, negative values, values above 255.99 m
+    (which uint16 cannot hold) or positive values below 1/512 m (which would round to 0, the code
+    for "no measurement") -- never a silently clipped file.
     """
     d = np.asarray(depth)
     if d.ndim != 2:
@@ -131,6 +132,13 @@ def write_depth_png(path: str | os.PathLike, depth: np.ndarray) -> None:
         raise ValueError(
             f"depth: max {d.max():.3f} m exceeds {MAX_DEPTH_PNG:.3f} m, the largest value a uint16 PNG "
             f"with scale 256 holds (is it in millimetres?) ({path})"
+        )
+    vanish = (d > 0) & (d < 0.5 / DEPTH_SCALE)
+    if vanish.any():
+        raise ValueError(
+            f"depth: {int(vanish.sum())} positive value(s) below {0.5 / DEPTH_SCALE:.5f} m (min "
+            f"{d[vanish].min():.2e} m) would be stored as 0 = 'no measurement' (is it in km?); set them to 0 "
+            f"explicitly or rescale ({path})"
         )
     _imwrite(Path(path), np.round(d.astype(np.float64) * DEPTH_SCALE).astype(np.uint16))
 
@@ -265,7 +273,16 @@ class Frame:
 
 
 def _stems(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
-    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in suffixes and not p.name.startswith(".")}
+    """Frame stem -> file for the files of ``folder`` with one of ``suffixes``; two files with one stem
+    (``0001.png`` and ``0001.jpg``) are an error, never a silent choice."""
+    stems: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() in suffixes and not p.name.startswith("."):
+            if p.stem in stems:
+                raise ValueError(f"{folder}: {stems[p.stem].name} and {p.name} are both frame {p.stem!r}; "
+                                 "keep one of them")
+            stems[p.stem] = p
+    return stems
 
 
 def _stem_mismatch(name_a: str, a: dict, name_b: str, b: dict) -> str:

@@ -30,10 +30,10 @@ def test_depth_png_round_trip_exact_on_the_1_256_grid(tmp_path):
 
 
 def test_depth_png_rounds_to_nearest_1_256(tmp_path):
-    d = np.array([[1.0 + 0.3 / 256, 1.0 + 0.7 / 256, 2.0 - 0.49 / 256, 0.4 / 256]])
+    d = np.array([[1.0 + 0.3 / 256, 1.0 + 0.7 / 256, 2.0 - 0.49 / 256, 0.6 / 256]])
     io.write_depth_png(tmp_path / "d.png", d)
     back = io.read_depth_png(tmp_path / "d.png")
-    np.testing.assert_array_equal(back, np.array([[1.0, 1.0 + 1 / 256, 2.0, 0.0]], dtype=np.float32))
+    np.testing.assert_array_equal(back, np.array([[1.0, 1.0 + 1 / 256, 2.0, 1 / 256]], dtype=np.float32))
     rng = np.random.default_rng(1)
     d = rng.uniform(0, 100, size=(20, 20))
     io.write_depth_png(tmp_path / "r.png", d)
@@ -46,6 +46,7 @@ def test_depth_png_rounds_to_nearest_1_256(tmp_path):
         (np.full((2, 2), 256.0), r"exceeds 255\.99\d* m"),
         (np.array([[1.0, 255.999]]), r"exceeds 255\.99\d* m"),
         (np.array([[1.0, -0.01]]), "negative values"),
+        (np.array([[1.0, 0.4 / 256]]), r"1 positive value\(s\) below 0\.00195 m .* stored as 0 = 'no measurement'"),
         (np.array([[1.0, np.nan]]), "NaN or inf"),
         (np.array([[np.inf, 1.0]]), "NaN or inf"),
         (np.ones((2, 2, 1)), r"depth: expected an \(H, W\) array in metres"),
@@ -332,6 +333,16 @@ def test_read_sequence_mismatched_stems_names_them(tiny_sequence):
     shutil.copy(tiny_sequence / "gt" / "000000.png", tiny_sequence / "gt" / "000009.png")
     msg = r"stems differ between rgb/ and sparse/: 2 frame\(s\) in rgb/ missing from sparse/: \['000001', '000009'\]"
     with pytest.raises(ValueError, match=msg):
+        io.read_sequence(tiny_sequence)
+
+
+def test_read_sequence_two_files_one_stem(tiny_sequence):
+    """rgb/000003.png next to rgb/000003.jpg: an error naming both, not a silent pick of one."""
+    rgb = tiny_sequence / "rgb"
+    png = sorted(rgb.glob("*.png"))[1]
+    cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)))
+    s = png.stem
+    with pytest.raises(ValueError, match=rf"{s}\.jpg and {s}\.png are both frame '{s}'; keep one"):
         io.read_sequence(tiny_sequence)
 
 
