@@ -14,8 +14,8 @@ For each case (B, C, H, W, Cg) -- input and output C channels, Cg guidance chann
    warm-up, the two methods interleaved so that load changes hit both alike. "GEMM floor" is the time
    of the three float32 matrix products that both methods must do (``W U``, ``gy U^T``, ``W^T gy``),
    alone, unchunked or in cache-warm chunks, whichever is faster; "bound" = unfold / floor is about
-   the largest speed-up any implementation doing those products can reach (at batch 1 the unfold
-   formulation's tensors stay in cache, it comes close to the floor, and the bound falls near 4x).
+   the largest speed-up any implementation doing those products can reach. At batch 1 the unfold
+   formulation's tensors fit in cache and its extra work is cheap, so the bound itself falls to ~4-5x.
 3. **Peak memory** of one forward + backward above what was allocated before it (the inputs):
    on CPU the peak of the bytes held by torch's allocator, obtained by replaying the allocation and
    free events of the torch profiler (``profile_memory=True``) in time order -- ``tracemalloc`` does
@@ -106,18 +106,21 @@ def gemm_floor(case, device, repeats):
     """A lower estimate of the float32 matrix-product time of one PAC forward+backward.
 
     Both methods compute ``y = W U``, ``dW = gy U^T`` and ``V = W^T gy`` with ``U`` (C*k*k, B*H*W). Timed
-    alone, unchunked and in chunks of :func:`default_chunk` columns with cache-warm operands (one chunk's
-    operands reused, time scaled by the number of chunks); the faster of the two is reported. No
-    implementation that does these products can be much faster, so ``unfold / floor`` bounds the speed-up.
+    alone, unchunked and in chunks of :func:`default_chunk` columns (as the fast path) with cache-warm
+    operands (one chunk's operands reused, time scaled by the number of chunks); median after a warm-up,
+    the faster of the two is reported. No implementation that does these products can be much faster,
+    so ``unfold / floor`` bounds the speed-up.
     """
-    b, c, h, w, _ = case
+    b, c, h, w, cg = case
     n = b * h * w
     best = float("inf")
-    for m in sorted({min(n, default_chunk(c, 3, device)), n}):
+    for m in sorted({min(n, default_chunk(max(c, cg), 3, device)), n}):
         g = torch.Generator().manual_seed(0)
         wt, u, gy = (torch.randn(*s, generator=g).to(device) for s in ((c, 9 * c), (9 * c, m), (c, m)))
         prods = (lambda: wt @ u, lambda: gy @ u.t(), lambda: wt.t() @ gy)
         times = []
+        for prod in prods:  # warm-up
+            prod()
         for _ in range(repeats):
             sync(device)
             t0 = time.perf_counter()

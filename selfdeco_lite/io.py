@@ -118,8 +118,8 @@ def write_depth_png(path: str | os.PathLike, depth: np.ndarray) -> None:
     """Write depth (metres) as a uint16 PNG with ``value = round(depth * 256)``.
 
     Raises ``ValueError`` for non-2-D arrays, NaN/inf, negative values, values above 255.99 m
-    (which uint16 cannot hold) or positive values below 1/512 m (which would round to 0, the code
-    for "no measurement") -- never a silently clipped file.
+    (which uint16 cannot hold) or positive values up to 1/512 m (which round to 0, the code for
+    "no measurement") -- never a silently clipped file.
     """
     d = np.asarray(depth)
     if d.ndim != 2:
@@ -133,14 +133,15 @@ def write_depth_png(path: str | os.PathLike, depth: np.ndarray) -> None:
             f"depth: max {d.max():.3f} m exceeds {MAX_DEPTH_PNG:.3f} m, the largest value a uint16 PNG "
             f"with scale 256 holds (is it in millimetres?) ({path})"
         )
-    vanish = (d > 0) & (d < 0.5 / DEPTH_SCALE)
+    stored = np.round(d.astype(np.float64) * DEPTH_SCALE)
+    vanish = (d > 0) & (stored == 0)
     if vanish.any():
         raise ValueError(
-            f"depth: {int(vanish.sum())} positive value(s) below {0.5 / DEPTH_SCALE:.5f} m (min "
+            f"depth: {int(vanish.sum())} positive value(s) up to {0.5 / DEPTH_SCALE:.5f} m (min "
             f"{d[vanish].min():.2e} m) would be stored as 0 = 'no measurement' (is it in km?); set them to 0 "
             f"explicitly or rescale ({path})"
         )
-    _imwrite(Path(path), np.round(d.astype(np.float64) * DEPTH_SCALE).astype(np.uint16))
+    _imwrite(Path(path), stored.astype(np.uint16))
 
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:

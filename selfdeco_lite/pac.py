@@ -15,7 +15,7 @@ one tap at a time; per chunk it builds ``U = K_o * x_o`` (k*k*Cin, m) in a reuse
 (padded), ``weight`` and the (k*k, L) kernel maps, and rebuilds ``U`` chunk by chunk in backward (two
 more matrix products: ``dW = gy U^T``, ``V = W^T gy``); the guidance gradient is assembled after the
 loop from the (k*k, L) maps ``s_o = K_o dL/dK_o``. Memory is O(input + chunk), not O(k*k input).
-Both this and the unfold formulation do the same three float32 matrix products; they are the floor
+Both this and the unfold formulation do the same three matrix products; they are the floor
 ``benchmarks/pac_bench.py`` reports next to the timings.
 :func:`pac_conv2d_unfold` is the direct unfold/einsum formulation (pacnet's ``native_impl``), kept as
 the reference for tests and ``benchmarks/pac_bench.py``.
@@ -119,14 +119,15 @@ def pac_kernel(guide: Tensor, kernel_size: int, dilation: int = 1, padding: int 
 KERNEL_FLOOR = 1e-20
 """Kernel values ``K < KERNEL_FLOOR`` are set to exactly 0 by :func:`pac_conv2d`.
 
-Guidance features that differ a lot (``||f_i - f_j||^2 > 175``, common for untrained or unnormalised
-features) give kernel values that underflow to float32 *subnormal* numbers (< 1.2e-38); CPU matrix
-products with subnormal operands are 10x slower or worse (measured: one 256-channel 8x10 PAC of the
-network 28 ms instead of 2.4 ms, the whole 2es-1dp forward 189 ms instead of 88 ms). A neighbour
-weighted by less than 1e-20 changes no float32 result that has any other contribution; the only
-visible difference is an output that would be < 1e-20 times its inputs and is now 0. The gradient
-is consistent (0 where the kernel is 0). :func:`pac_kernel` and :func:`pac_conv2d_unfold` keep the
-exact values (they are the references)."""
+Guidance features that differ a lot (``174.7 < ||f_i - f_j||^2 < 207`` in float32, common for
+untrained or unnormalised features; above that ``exp`` gives exactly 0) give *subnormal* kernel values
+(< 1.2e-38), and CPU matrix products with subnormal operands are 10x slower or worse (measured: one
+256-channel 8x10 PAC of the network 28 ms instead of 2.4 ms, the whole 2es-1dp forward 189 ms instead
+of 88 ms). A neighbour weighted by less than 1e-20 only matters where everything else in the window
+contributes less than ~1e-13 times as much (e.g. ``x = 0`` at every other tap); such an output changes
+by at most that neighbour's ``1e-20 |W x|``. The gradient is consistent (0 where the kernel is 0).
+``U = K x`` can still be subnormal for features ``|x| < ~1e-18``, which trained networks do not produce.
+:func:`pac_kernel` and :func:`pac_conv2d_unfold` keep the exact values (they are the references)."""
 
 
 def _flatten_padded(t: Tensor, padding: int, tail: int) -> Tensor:
@@ -337,10 +338,12 @@ def pac_conv2d(x: Tensor, guide: Tensor, weight: Tensor, bias: Tensor | None = N
         chunk: output columns per chunk (default :func:`default_chunk`); changes speed, not results.
 
     Under autocast (AMP) the inputs are cast to float32 and the PAC runs in float32. Kernel values below
-    :data:`KERNEL_FLOOR` (1e-20) count as 0, which keeps subnormal numbers out of the matrix products.
+    :data:`KERNEL_FLOOR` (1e-20) count as 0, which keeps subnormal kernel values (10x slower matrix
+    products on CPU) out of the computation.
 
     Memory: forward keeps zero-padded copies of ``x`` and ``guide`` and the k*k single-channel kernel
-    maps; the work buffers hold ``k*k*Cin*chunk`` floats. Not twice differentiable.
+    maps; the work buffers hold ``k*k*Cin*chunk`` values (two in backward) plus one guide-sized buffer,
+    and backward the (k*k, L) maps ``s_o``. Not twice differentiable.
 
     Convention: see the module docstring (window centre, zero padding, tap order ``o = a k + b``).
     """
@@ -348,6 +351,8 @@ def pac_conv2d(x: Tensor, guide: Tensor, weight: Tensor, bias: Tensor | None = N
         x, guide, weight = x.float(), guide.float(), weight.float()  # under AMP, PAC runs in float32
         bias = None if bias is None else bias.float()
     padding, half = _check_args(x, guide, weight, bias, dilation, padding)
+    if x.shape[0] == 0:  # an empty batch: nothing to chunk; the reference gives the empty result and graph
+        return pac_conv2d_unfold(x, guide, weight, bias, dilation, padding)
     if chunk is None:
         chunk = default_chunk(max(x.shape[1], weight.shape[0], guide.shape[1]), weight.shape[-1], x.device)
     elif not isinstance(chunk, int) or chunk < 1:

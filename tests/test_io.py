@@ -46,7 +46,8 @@ def test_depth_png_rounds_to_nearest_1_256(tmp_path):
         (np.full((2, 2), 256.0), r"exceeds 255\.99\d* m"),
         (np.array([[1.0, 255.999]]), r"exceeds 255\.99\d* m"),
         (np.array([[1.0, -0.01]]), "negative values"),
-        (np.array([[1.0, 0.4 / 256]]), r"1 positive value\(s\) below 0\.00195 m .* stored as 0 = 'no measurement'"),
+        (np.array([[1.0, 0.4 / 256]]), r"1 positive value\(s\) up to 0\.00195 m .* stored as 0 = 'no measurement'"),
+        (np.array([[1.0, 1 / 512]], np.float32), r"1 positive value\(s\) up to 0\.00195 m"),  # rounds half to 0
         (np.array([[1.0, np.nan]]), "NaN or inf"),
         (np.array([[np.inf, 1.0]]), "NaN or inf"),
         (np.ones((2, 2, 1)), r"depth: expected an \(H, W\) array in metres"),

@@ -188,30 +188,41 @@ def test_pac_kernel_values():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_kernel_floor_keeps_subnormals_out(dtype):
-    """Kernel values below KERNEL_FLOOR count as 0 in the fast path; values above it are kept exactly.
+    """Kernel values below KERNEL_FLOOR count as 0 in the fast path; values above it are kept.
 
-    One 1-channel guide pixel per row differs from its left neighbour by ``d``; x = 1 only there, so
-    the output one pixel to its right is ``W[.., 1, 0] K`` with ``K = exp(-0.5 d^2)`` and nothing else.
+    One 1-channel guide column differs from its left neighbour by ``d``; x = 1 only in the left column,
+    so the output right of the step is ``3 K`` (three taps of that column) with ``K = exp(-0.5 d^2)``.
+    ``K = 1e-40`` is a float32 subnormal (the unfold reference produces one), ``1e-15`` is kept.
     """
     x = torch.zeros(1, 1, 3, 4, dtype=dtype)
     x[0, 0, :, 1] = 1.0
     weight = torch.ones(1, 1, 3, 3, dtype=dtype)
-    ks = {"tiny (~1e-37, subnormal-prone)": 1e-37, "above the floor": 1e-15}
-    for name, k_want in ks.items():
+    tiny = torch.finfo(torch.float32).tiny
+    for k_want, rel in ((1e-40, 1e-2), (1e-15, 1e-4)):  # float32 subnormals carry fewer digits
         guide = torch.zeros(1, 1, 3, 4, dtype=dtype)
         guide[0, 0, :, 2:] = math.sqrt(-2 * math.log(k_want))  # ||f_i - f_j||^2 = -2 log K across columns 1|2
         ref = pac_conv2d_unfold(x, guide, weight)
         fast = pac_conv2d(x, guide, weight)
-        assert ref[0, 0, 1, 2].item() == pytest.approx(3 * k_want, rel=1e-4), name  # 3 taps of column 1
+        assert ref[0, 0, 1, 2].item() == pytest.approx(3 * k_want, rel=rel), k_want
         if k_want < KERNEL_FLOOR:
-            assert fast[0, 0, 1, 2].item() == 0.0, name
-            tiny = fast[(fast != 0) & (fast.abs() < torch.finfo(torch.float32).tiny)]
-            assert tiny.numel() == 0, name
+            assert fast[0, 0, 1, 2].item() == 0.0 and fast[0, 0, 0, 2].item() == 0.0, k_want
+            assert not bool(((fast != 0) & (fast.abs() < tiny)).any()), k_want
+            if dtype == torch.float32:  # the check above is meaningful: without the floor there are subnormals
+                assert bool(((ref != 0) & (ref.abs() < tiny)).any())
         else:
-            assert fast[0, 0, 1, 2].item() == pytest.approx(3 * k_want, rel=1e-4), name
+            assert fast[0, 0, 1, 2].item() == pytest.approx(3 * k_want, rel=1e-4), k_want
         same = (fast - ref).abs() <= 1e-6  # every other pixel: identical up to rounding
         same[0, 0, :, 2] = True
-        assert bool(same.all()), name
+        assert bool(same.all()), k_want
+
+
+def test_empty_batch():
+    x, guide, weight, bias = _inputs(1, 2, 3, 2, 5, 6, 3)
+    x, guide = x.detach()[:0].requires_grad_(), guide.detach()[:0].requires_grad_()
+    y = pac_conv2d(x, guide, weight, bias)
+    assert y.shape == (0, 3, 5, 6)
+    y.sum().backward()
+    assert x.grad.shape == x.shape and float(weight.grad.abs().sum()) == 0.0
 
 
 def test_module_parameters_like_conv2d():
