@@ -27,6 +27,7 @@ from .warp import inverse_warp
 __all__ = [
     "SSIM_C1",
     "SSIM_C2",
+    "box_mean3",
     "ssim",
     "photometric",
     "Reprojection",
@@ -50,6 +51,17 @@ def _check_same(x: Tensor, y: Tensor, name_x: str, name_y: str) -> None:
 # ----------------------------------------------------------------------------- photometric
 
 
+def box_mean3(t: Tensor) -> Tensor:
+    """3x3 box mean without padding: (..., H, W) -> (..., H-2, W-2), ``out[i, j] = mean(t[i:i+3, j:j+3])``.
+
+    The same numbers as ``F.avg_pool2d(t, 3, stride=1)`` up to rounding, computed separably (three
+    shifted row sums, then three column sums): on CPU about 3x faster forward+backward, because
+    ``avg_pool2d``'s CPU backward is slow (it was a quarter of a training step's time).
+    """
+    rows = t[..., :, :-2] + t[..., :, 1:-1] + t[..., :, 2:]
+    return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
+
+
 def ssim(x: Tensor, y: Tensor) -> Tensor:
     """Per-pixel SSIM index with a 3x3 box window (Monodepth2's ``SSIM`` layer, before ``(1-.)/2``).
 
@@ -57,7 +69,8 @@ def ssim(x: Tensor, y: Tensor) -> Tensor:
                                      {(\\mu_x^2 + \\mu_y^2 + C_1)(\\sigma_x^2 + \\sigma_y^2 + C_2)}
 
     ``mu``, ``sigma`` are 3x3 box means over a reflection-padded image (``sigma_x^2 = E[x^2] - mu_x^2``,
-    ``sigma_xy = E[xy] - mu_x mu_y``), ``C1 = 0.01^2``, ``C2 = 0.03^2`` (data range 1).
+    ``sigma_xy = E[xy] - mu_x mu_y``), ``C1 = 0.01^2``, ``C2 = 0.03^2`` (data range 1). The box mean is
+    :func:`box_mean3` (Monodepth2's ``AvgPool2d(3, 1)``, computed separably).
 
     Args:
         x, y: (B, C, H, W) images in [0, 1], H, W >= 2.
@@ -69,7 +82,7 @@ def ssim(x: Tensor, y: Tensor) -> Tensor:
     if min(x.shape[-2:]) < 2:
         raise ValueError(f"ssim: reflection padding needs H, W >= 2, got {tuple(x.shape[-2:])}")
     xp, yp = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    pool = lambda t: F.avg_pool2d(t, kernel_size=3, stride=1)  # noqa: E731
+    pool = box_mean3
     mu_x, mu_y = pool(xp), pool(yp)
     sigma_x = pool(xp * xp) - mu_x**2
     sigma_y = pool(yp * yp) - mu_y**2

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 import selfdeco_lite as sd
 from selfdeco_lite.losses import (
+    box_mean3,
     min_reprojection,
     photometric,
     smoothness,
@@ -49,6 +50,17 @@ def _rand(*shape, seed=0, dtype=torch.float64):
 
 
 # ----------------------------------------------------------------------------- SSIM, photometric
+
+
+def test_box_mean3_equals_avg_pool2d():
+    t = _rand(2, 3, 7, 9, seed=12).requires_grad_()
+    out = box_mean3(t)
+    want = torch.nn.functional.avg_pool2d(t, 3, stride=1)
+    torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-14)
+    gy = _rand(2, 3, 5, 7, seed=13)
+    torch.testing.assert_close(torch.autograd.grad(out, t, gy)[0], torch.autograd.grad(want, t, gy)[0],
+                               rtol=1e-12, atol=1e-14)
+    assert box_mean3(torch.ones(1, 1, 4, 4)).shape == (1, 1, 2, 2)
 
 
 def test_ssim_matches_numpy_reference():
