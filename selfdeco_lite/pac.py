@@ -126,7 +126,7 @@ untrained or unnormalised features; above that ``exp`` gives exactly 0) give *su
 of 88 ms). A neighbour weighted by less than 1e-20 only matters where everything else in the window
 contributes less than ~1e-13 times as much (e.g. ``x = 0`` at every other tap); such an output changes
 by at most that neighbour's ``1e-20 |W x|``. The gradient is consistent (0 where the kernel is 0).
-``U = K x`` can still be subnormal for features ``|x| < ~1e-18``, which trained networks do not produce.
+``U = K x`` can still be subnormal where features are tiny (``|x| < ~1e-18``, rare in practice).
 :func:`pac_kernel` and :func:`pac_conv2d_unfold` keep the exact values (they are the references)."""
 
 
