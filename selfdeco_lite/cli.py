@@ -51,20 +51,128 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+_NONE = "none"
+_CLEARED = object()  # "--field none": set the field to None, whatever the recipe or config file say
+
+
+def _config_fields():
+    """``(field, resolved type)`` of every :class:`~selfdeco_lite.train.TrainConfig` field that is a flag."""
+    import dataclasses
+    import typing
+
+    from .train import TrainConfig
+
+    hints = typing.get_type_hints(TrainConfig)
+    return [(f, hints[f.name]) for f in dataclasses.fields(TrainConfig) if f.name not in ("data", "out")]
+
+
+def _flag_spec(f, tp) -> dict:
+    """argparse keyword arguments for one config field, derived from its type and metadata."""
+    import types
+    import typing
+
+    args = typing.get_args(tp)
+    optional = type(None) in args
+    base = next((a for a in args if a is not type(None)), tp) if optional else tp
+    origin = typing.get_origin(base)
+    elem = typing.get_args(base)
+    if f.metadata.get("kind") == "size":
+        conv, nargs = _size, None
+    elif origin is tuple:
+        conv = elem[0]
+        nargs = "+" if (len(elem) == 2 and elem[1] is Ellipsis) else len(elem)
+    else:
+        conv, nargs = base, None
+    spec: dict = {"type": conv}
+    if "choices" in f.metadata:
+        spec["choices"] = tuple(f.metadata["choices"]) + ((_NONE,) if optional else ())
+        spec["type"] = str
+    if optional and nargs is not None:  # "--holdout none" or "--holdout 0.1 0.4"
+        spec.update(nargs="+", action=_TupleOrNone, type=str, length=nargs, convert=conv)
+    elif optional and "choices" not in spec:  # "none" sets the field to None (e.g. to undo a recipe's value)
+        spec["type"] = lambda text, inner=spec["type"]: _CLEARED if text.lower() == _NONE else inner(text)
+    elif nargs is not None:
+        spec["nargs"] = nargs
+    return spec
+
+
+class _TupleOrNone(argparse.Action):
+    """``none`` -> None, else ``length`` values converted by ``convert`` into a tuple."""
+
+    def __init__(self, *args, length: int | str, convert, **kwargs):
+        self.length, self.convert = length, convert
+        super().__init__(*args, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if len(values) == 1 and values[0].lower() == _NONE:
+            return setattr(namespace, self.dest, _CLEARED)
+        if self.length != "+" and len(values) != self.length:
+            parser.error(f"{option_string}: expected {self.length} values or 'none', got {len(values)}")
+        try:
+            setattr(namespace, self.dest, tuple(self.convert(v) for v in values))
+        except ValueError:
+            parser.error(f"{option_string}: expected numbers or 'none', got {' '.join(values)}")
+
+
+def _default_text(name: str, default) -> str:
+    from .train import RECIPES
+
+    show = lambda v: _NONE if v is None else (" ".join(map(str, v)) if isinstance(v, tuple) else str(v))  # noqa: E731
+    text = f"default: {show(default)}"
+    for recipe, values in RECIPES.items():
+        if name in values and values[name] != default:
+            text += f"; {recipe} recipe: {show(values[name])}"
+    return text
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per :class:`~selfdeco_lite.train.TrainConfig` field, help and defaults taken from the dataclass.
+
+    ``field_name`` -> ``--field-name``; booleans get ``--name / --no-name``; optional fields accept
+    ``none``; tuples take several values; sizes are ``WxH``. A flag not given leaves the field to the
+    recipe, then the ``--config`` file, then the dataclass default. ``--steps`` and ``--epochs``
+    exclude each other. Extra spellings kept for older commands: ``--method``, ``--lr-unit``,
+    ``--workers``, ``--quiet`` (= ``--no-progress``).
+    """
+    groups: dict[str, argparse._MutuallyExclusiveGroup] = {}
+    for f, tp in _config_fields():
+        flag = "--" + f.name.replace("_", "-")
+        target = parser
+        if "group" in f.metadata:
+            if f.metadata["group"] not in groups:
+                groups[f.metadata["group"]] = parser.add_mutually_exclusive_group()
+            target = groups[f.metadata["group"]]
+        default = "auto" if f.name == "recipe" else f.default  # the command line's recipe is auto
+        helptext = f"{f.metadata.get('help', '')} ({_default_text(f.name, default)})"
+        if tp is bool:
+            target.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=helptext)
+            for alias in f.metadata.get("aliases", ()):  # a negative alias: --quiet
+                target.add_argument(alias, dest=f.name, action="store_false", default=None,
+                                    help=f"same as --no-{f.name.replace('_', '-')}")
+            continue
+        names = [flag, *f.metadata.get("aliases", ())]
+        spec = _flag_spec(f, tp)
+        metavar = "WxH" if f.metadata.get("kind") == "size" else ("X" if spec.get("nargs") else f.name.upper())
+        if "choices" in spec:
+            metavar = None
+        if spec.get("action") is _TupleOrNone:
+            metavar = "X"
+        target.add_argument(*names, dest=f.name, default=None, metavar=metavar, help=helptext, **spec)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train import NonFiniteLossError, load_config, train
 
-    size = args.size
-    overrides = dict(data=str(args.data), out=str(args.out), variant=args.variant, encoder=args.encoder,
-                     width=args.width, size=size, batch_size=args.batch_size, steps=args.steps, epochs=args.epochs,
-                     pose=args.pose, pnp_method=args.method, mode=args.mode, val_data=args.val_data, lr=args.lr,
-                     lr_halve_every=args.lr_halve_every, lr_schedule_unit=args.lr_unit, seed=args.seed,
-                     device=args.device, num_workers=args.workers, depth_reduction=args.depth_reduction,
-                     lambda_d=args.lambda_d, lambda_s=args.lambda_s, offsets=args.offsets,
-                     imagenet_weights=args.imagenet_weights, max_depth=args.max_depth, min_depth=args.min_depth,
-                     checkpoint_every=args.checkpoint_every, log_every=args.log_every,
-                     augment=False if args.no_augment else None, progress=False if args.quiet else None)
-    cfg = load_config(args.config, **overrides)
+    given, cleared = {}, []
+    for f, _ in _config_fields():
+        value = getattr(args, f.name, None)
+        if value is _CLEARED or (value == _NONE and "choices" in f.metadata):
+            cleared.append(f.name)
+        elif value is not None:
+            given[f.name] = value
+    cfg = load_config(args.config, clear=cleared, data=str(args.data), out=str(args.out), **given)
+    print(f"recipe: {cfg.recipe} ({cfg.encoder} x{cfg.width:g}, {cfg.variant}, prior {cfg.prior or 'none'}, "
+          f"lr {cfg.lr:g}, batch {cfg.batch_size}, device {cfg.device})", flush=True)
     try:
         last = train(cfg, resume=args.resume)
     except NonFiniteLossError as e:
@@ -91,42 +199,16 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 def _add_train(sub) -> None:
     t = sub.add_parser("train", help="train a depth-completion network (self-supervised by default)",
                        description="Train SelfDeco on sequence folders (python -m selfdeco_lite poses DATA first for "
-                                   "--pose pnp). Flags override --config (a .toml or .json file of TrainConfig fields). "
-                                   "Runs unchanged under torchrun --nproc_per_node=K for multi-GPU / multi-process.")
+                                   "--pose pnp). Every TrainConfig field is a flag; flags override --config (a .toml "
+                                   "or .json file of TrainConfig fields), which overrides the recipe (--recipe auto: "
+                                   "the paper's on CUDA, the CPU recipe otherwise). Runs unchanged under torchrun "
+                                   "--nproc_per_node=K for multi-GPU / multi-process.")
     t.add_argument("data", type=Path, help="folder of sequence folders to train on")
     t.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, config.json, log.csv, curves.png")
     t.add_argument("--config", type=Path, help="TOML/JSON file with TrainConfig fields")
     t.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly where it stopped")
-    t.add_argument("--variant", choices=("1e-1d", "2e-1d", "2es-1d", "2es-1dp"), help="network variant (default 2es-1dp)")
-    t.add_argument("--encoder", choices=("resnet18", "resnet34"), help="RGB encoder (default resnet34)")
-    t.add_argument("--width", type=float, help="channel width multiplier, e.g. 0.25 for CPU runs (default 1.0)")
-    t.add_argument("--imagenet-weights", help="torchvision-format ResNet state dict to initialise the RGB encoder")
-    g = t.add_mutually_exclusive_group()
-    g.add_argument("--steps", type=int, help="total optimiser steps")
-    g.add_argument("--epochs", type=int, help="total epochs (default 30)")
-    t.add_argument("--size", type=_size, metavar="WxH", help="training size (default: stored size)")
-    t.add_argument("--batch-size", type=int, help="batch size per process (default 16)")
-    t.add_argument("--pose", choices=("pnp", "gt"), help="relative poses: cached PnP (default) or poses.txt")
-    t.add_argument("--method", help="keypoint method of the PnP cache (default xfeat)")
-    t.add_argument("--offsets", type=int, nargs="+", help="source frame offsets (default -1 1)")
-    t.add_argument("--mode", choices=("self", "ma2019", "supervised"), help="objective (default self)")
-    t.add_argument("--val-data", help="sequence folders with gt/ for validation metrics each epoch")
-    t.add_argument("--lr", type=float, help="initial learning rate (default 1e-4)")
-    t.add_argument("--lr-halve-every", type=int, help="halve the learning rate every N epochs (default 10)")
-    t.add_argument("--lr-unit", choices=("epoch", "step"), help="unit of --lr-halve-every (default epoch)")
-    t.add_argument("--lambda-d", type=float, help="sparse-depth weight (default 0.001)")
-    t.add_argument("--lambda-s", type=float, help="smoothness weight (default 0.1)")
-    t.add_argument("--depth-reduction", choices=("sum", "mean"), help="sparse-depth term: sum (paper) or mean")
-    t.add_argument("--min-depth", type=float, help="network output range, metres (default 0.1)")
-    t.add_argument("--max-depth", type=float, help="network output range, metres (default 10)")
-    t.add_argument("--no-augment", action="store_true", help="no flips, crops or colour jitter")
-    t.add_argument("--seed", type=int, help="seed (default 0)")
-    t.add_argument("--device", help="auto, cpu, cuda or cuda:N (default auto)")
-    t.add_argument("--workers", type=int, help="DataLoader workers (default 0)")
-    t.add_argument("--log-every", type=int, help="steps between log rows (default 10)")
-    t.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default 100)")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
-    t.set_defaults(func=_cmd_train)
+    add_config_arguments(t)
+    t.set_defaults(func=_cmd_train, recipe="auto")
 
     p = sub.add_parser("predict", help="complete one sparse depth map with a trained model",
                        description="Run a trained checkpoint on one RGB image and its sparse depth PNG (uint16, m x 256) "

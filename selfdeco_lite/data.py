@@ -43,7 +43,15 @@ PoseReader = Callable[[io.Sequence, Seq[int]], tuple[np.ndarray, np.ndarray]]
 
 @dataclass
 class AugmentConfig:
-    """Training-time augmentation. ``brightness=0.2`` draws a factor in [0.8, 1.2], etc."""
+    """Training-time augmentation.
+
+    ``brightness=0.2`` multiplies the image by a factor drawn from [0.8, 1.2], ``contrast`` and
+    ``saturation`` likewise; ``hue=0.05`` shifts the hue by up to 0.05 of a turn. ``holdout=(0.1, 0.4)``
+    (beyond the paper; 0 or ``None`` switches it off) hides a random fraction drawn from that range of
+    the sparse points from the network's input; the losses still see every point (``sparse_all``), so
+    the hidden ones teach the network to interpolate -- a label-free signal, since the sparse depth is
+    the sensor's own input.
+    """
 
     flip: bool = True
     crop: bool = True
@@ -51,6 +59,7 @@ class AugmentConfig:
     contrast: float = 0.2
     saturation: float = 0.2
     hue: float = 0.05
+    holdout: tuple[float, float] | None = None
 
 
 def flip_pose(T: np.ndarray) -> np.ndarray:
@@ -99,16 +108,21 @@ class SequenceDataset(torch.utils.data.Dataset):
         augment: an :class:`AugmentConfig` or ``None`` (no augmentation: evaluation).
         with_gt: also return ``gt`` (evaluation only).
         seed: augmentation seed.
+        fill: also return ``fill``, the classical fill (:func:`selfdeco_lite.baselines.fill`, ``"linear"``
+            or ``"nearest"``) of the network's sparse input, for a model with a prior; ``None``: none.
 
     Each item is a dict: ``rgb`` (3,H,W) float [0,1] target, ``rgb_aug`` (3,H,W) network input,
-    ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres, ``K`` (3,3), ``T_s_t`` (S,4,4), ``pose_valid``
-    (S,) bool, ``index``, and ``gt`` (1,H,W) when asked.
+    ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres (the network's input), ``sparse_all`` (1,H,W)
+    every measured point (differs from ``sparse`` only with ``augment.holdout``; the losses use it),
+    ``K`` (3,3), ``T_s_t`` (S,4,4), ``pose_valid`` (S,) bool, ``index``, ``fill`` (1,H,W) when asked and
+    ``gt`` (1,H,W) when asked.
     """
 
     def __init__(self, roots: str | Path | Seq[str | Path], offsets: Seq[int] = (-1, 1),
                  size: tuple[int, int] | None = None, crop: tuple[int, int] | None = None,
                  pose: str | PoseReader = "pnp", pnp_method: str = "xfeat",
-                 augment: AugmentConfig | None = None, with_gt: bool = False, seed: int = 0):
+                 augment: AugmentConfig | None = None, with_gt: bool = False, seed: int = 0,
+                 fill: str | None = None):
         if isinstance(roots, (str, Path)):
             roots = io.find_sequences(roots)
             if not roots:
@@ -117,6 +131,15 @@ class SequenceDataset(torch.utils.data.Dataset):
             raise ValueError(f"offsets: expected non-zero frame offsets such as (-1, 1), got {tuple(offsets)}")
         self.offsets = tuple(int(o) for o in offsets)
         self.size, self.crop, self.augment, self.with_gt, self.seed = size, crop, augment, with_gt, seed
+        from .baselines import FILLS
+
+        if fill is not None and fill not in FILLS:
+            raise ValueError(f"fill: expected None or one of {FILLS}, got {fill!r}")
+        self.fill = fill
+        if augment is not None and augment.holdout:
+            lo, hi = augment.holdout
+            if not 0 <= lo <= hi < 1:
+                raise ValueError(f"augment.holdout: expected a range 0 <= lo <= hi < 1 of point fractions, got {augment.holdout}")
         self.epoch = 0
         if pose == "gt":
             reader: PoseReader = gt_pose_reader
@@ -196,28 +219,49 @@ class SequenceDataset(torch.utils.data.Dataset):
             K[0, 1] = -K[0, 1]
             T = flip_pose(T)
         T = np.where(valid[:, None, None], T, np.eye(4))  # invalid poses are flagged, never used
+        sparse = self._image(frame.sparse, geo, "sparse").astype(np.float32)
+        sparse_in = self._holdout(sparse, rng) if rng is not None and self.augment.holdout else sparse
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float() / 255.0  # noqa: E731
         rgb_t = to_t(rgb)
         item = {
             "rgb": rgb_t,
             "rgb_aug": self._jitter(rgb_t, rng) if rng is not None else rgb_t,
             "sources": torch.stack([to_t(s) for s in sources]),
-            "sparse": torch.from_numpy(self._image(frame.sparse, geo, "sparse"))[None].float(),
+            "sparse": torch.from_numpy(sparse_in)[None].float(),
+            "sparse_all": torch.from_numpy(sparse)[None].float(),
             "K": torch.from_numpy(K).float(),
             "T_s_t": torch.from_numpy(T).float(),
             "pose_valid": torch.from_numpy(valid),
             "index": index,
         }
+        if self.fill is not None:
+            from .baselines import fill as classical_fill
+
+            if not (sparse_in > 0).any():
+                raise ValueError(f"{seq.root}: frame {t} has no sparse point (after resizing/cropping); "
+                                 "a model with a prior needs at least one")
+            item["fill"] = torch.from_numpy(classical_fill(sparse_in, self.fill))[None].float()
         if self.with_gt:
             item["gt"] = torch.from_numpy(self._image(frame.gt, geo, "gt"))[None].float()
         return item
+
+    def _holdout(self, sparse: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Hide a random fraction (drawn from ``augment.holdout``) of the measured points; keep at least one."""
+        lo, hi = self.augment.holdout
+        v, u = np.nonzero(sparse)
+        n_hide = min(len(u) - 1, int(round(float(rng.uniform(lo, hi)) * len(u))))
+        out = sparse.copy()
+        if n_hide > 0:
+            hide = rng.choice(len(u), size=n_hide, replace=False)
+            out[v[hide], u[hide]] = 0
+        return out
 
     def _jitter(self, img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
         import kornia.enhance as ke
 
         a = self.augment
         x = img[None]
-        x = ke.adjust_brightness(x, float(rng.uniform(-a.brightness, a.brightness)), clip_output=True) if a.brightness else x
+        x = (x * float(rng.uniform(1 - a.brightness, 1 + a.brightness))).clamp(0, 1) if a.brightness else x
         x = ke.adjust_contrast(x, float(rng.uniform(1 - a.contrast, 1 + a.contrast)), clip_output=True) if a.contrast else x
         x = ke.adjust_saturation(x, float(rng.uniform(1 - a.saturation, 1 + a.saturation))) if a.saturation else x
         x = ke.adjust_hue(x, float(rng.uniform(-a.hue, a.hue)) * 2 * np.pi) if a.hue else x

@@ -29,6 +29,7 @@ __all__ = [
     "SSIM_C2",
     "box_mean3",
     "ssim",
+    "erode_valid",
     "photometric",
     "Reprojection",
     "min_reprojection",
@@ -90,6 +91,17 @@ def ssim(x: Tensor, y: Tensor) -> Tensor:
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     den = (mu_x**2 + mu_y**2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
     return num / den
+
+
+def erode_valid(valid: Tensor) -> Tensor:
+    """(B, 1, H, W) bool -> bool: true where every pixel of the 3x3 window (inside the image) is valid.
+
+    SSIM's 3x3 window reads the neighbours of a pixel; where a warp leaves a neighbour invalid (out of
+    view, filled with 0), a *perfect* warp still gives a large error at the valid pixel next to it, so
+    those pixels must not count. Windows are clipped at the image border (where SSIM reflects).
+    """
+    check_shape(valid, ["B", "C", "H", "W"], "valid")
+    return -F.max_pool2d(-valid.float(), 3, stride=1, padding=1) > 0.5
 
 
 def photometric(x: Tensor, y: Tensor, alpha: float = 0.85) -> Tensor:
@@ -345,6 +357,7 @@ def total_loss(
     lambda_d: float = 1e-3,
     lambda_s: float = 0.1,
     alpha: float = 0.85,
+    lambda_p: float = 1.0,
     automask: bool = True,
     min_reproj: bool = True,
     depth_reduction: str = "sum",
@@ -360,7 +373,9 @@ def total_loss(
 
     * the inverse depth is bilinearly upsampled to the full ``H x W`` (``align_corners=False``) and
       ``D = 1 / max(inv, min_inv_depth)``; every source is warped with it (:func:`inverse_warp`, full-res
-      ``K``) and scored with :func:`photometric`; :func:`min_reprojection` takes the per-pixel min over
+      ``K``) and scored with :func:`photometric`; with SSIM (``alpha > 0``) a warped pixel counts only
+      if its whole 3x3 window is valid (:func:`erode_valid`), since SSIM would read the zero-filled
+      invalid neighbours; :func:`min_reprojection` takes the per-pixel min over
       usable sources (or the mean, ``min_reproj=False``) and, with ``automask``, the auto-mask against
       the unwarped sources. ``L_photo`` = the mean over all ``H x W`` pixels of ``loss * mask`` per sample
       (masked pixels count as 0, Monodepth2's normalisation), averaged over samples that have at least
@@ -384,6 +399,8 @@ def total_loss(
         sparse: (B, 1, H, W) sparse depth, metres, 0 = none.
         inv_depths: network outputs, finest first, each (B, 1, h_k, w_k) in 1/m; ``inv_depths[0]`` is H x W.
         lambda_d, lambda_s, alpha: the paper's weights (0.001, 0.1, 0.85).
+        lambda_p: weight of the photometric term (1 in the paper; 0 for the "what does the photometric
+            signal buy" ablation -- the term is then not even computed).
         automask: use the auto-mask (else every usable pixel counts).
         min_reproj: per-pixel minimum over sources (else their mean).
         depth_reduction: ``"sum"`` (paper) or ``"mean"``, see :func:`sparse_depth_loss`.
@@ -411,29 +428,32 @@ def total_loss(
     n_photo = has_pose.sum().clamp(min=1)
 
     photo_k, depth_k, smooth_k, total = [], [], [], target.new_zeros(())
+    kept = target.new_zeros(())
     for k, inv in enumerate(inv_depths):
         inv_full = inv if inv.shape[-2:] == (h, w) else F.interpolate(inv, size=(h, w), mode="bilinear", align_corners=False)
         depth = 1.0 / inv_full.clamp(min=min_inv_depth)
-        errs, valids = [], []
-        for src, T in zip(sources, poses):
-            warped, valid = inverse_warp(src, depth, T, K)
-            errs.append(photometric(warped, target, alpha))
-            valids.append(valid)
-        valid = torch.cat(valids, dim=1) & src_valid
-        rep = min_reprojection(torch.cat(errs, 1), identity, valid=valid,
-                               identity_valid=None if identity is None else src_valid.expand_as(identity),
-                               reduce="min" if min_reproj else "mean", tie_tol=automask_tol)
-        per_sample = torch.where(rep.mask, rep.loss, torch.zeros_like(rep.loss)).mean(dim=(1, 2, 3))  # B
-        photo = torch.where(has_pose, per_sample, torch.zeros_like(per_sample)).sum() / n_photo
+        photo = target.new_zeros(())
+        if lambda_p != 0:
+            errs, valids = [], []
+            for src, T in zip(sources, poses):
+                warped, valid = inverse_warp(src, depth, T, K)
+                errs.append(photometric(warped, target, alpha))
+                valids.append(erode_valid(valid) if alpha > 0 else valid)
+            valid = torch.cat(valids, dim=1) & src_valid
+            rep = min_reprojection(torch.cat(errs, 1), identity, valid=valid,
+                                   identity_valid=None if identity is None else src_valid.expand_as(identity),
+                                   reduce="min" if min_reproj else "mean", tie_tol=automask_tol)
+            per_sample = torch.where(rep.mask, rep.loss, torch.zeros_like(rep.loss)).mean(dim=(1, 2, 3))  # B
+            photo = torch.where(has_pose, per_sample, torch.zeros_like(per_sample)).sum() / n_photo
+            if k == 0:
+                kept = (rep.mask & has_pose[:, None, None, None]).sum() / (n_photo * h * w)
         dloss = sparse_depth_loss(depth, sparse, reduction=depth_reduction)
         img_k = target if inv.shape[-2:] == (h, w) else F.interpolate(target, size=inv.shape[-2:], mode="area")
         sloss = smoothness(inv, img_k)
-        total = total + photo + lambda_d * dloss + lambda_s * sloss / 2**k
+        total = total + lambda_p * photo + lambda_d * dloss + lambda_s * sloss / 2**k
         photo_k.append(photo)
         depth_k.append(dloss)
         smooth_k.append(sloss)
-        if k == 0:
-            kept = (rep.mask & has_pose[:, None, None, None]).sum() / (n_photo * h * w)
     total = total / len(inv_depths)
     mean = lambda xs: torch.stack(xs).mean().detach()  # noqa: E731
     parts = {"loss": total.detach(), "photo": mean(photo_k), "depth": mean(depth_k), "smooth": mean(smooth_k),

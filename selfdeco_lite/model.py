@@ -15,7 +15,12 @@ Three parts (paper Fig. 2):
   BN, LeakyReLU(0.2), concatenation). Heads at 1, 1/2, 1/4 and 1/8 predict inverse depth through a
   sigmoid mapped to ``[1/max_depth, 1/min_depth]``.
 
-Variants (paper Fig. 7): ``1e-1d`` one encoder on ``concat(rgb, sparse)`` (early fusion); ``2e-1d``
+Beyond the paper (documented in ``docs/paper_vs_implementation.md``): a full-resolution decoder skip
+(``full_res``, on by default, as in Ma et al. 2019) and an optional classical-fill *prior* (``prior``):
+the network then predicts a bounded multiplicative correction of the linear (or nearest) fill of its own
+sparse input, which makes minutes of CPU training count.
+
+Variants (paper Fig. 6): ``1e-1d`` one encoder on ``concat(rgb, sparse)`` (early fusion); ``2e-1d``
 RGB encoder + plain-convolution depth encoder, concatenation; ``2es-1d`` sparse-convolution depth
 encoder, concatenation; ``2es-1dp`` the full model (sparse convolutions + PAC fusion).
 
@@ -253,12 +258,16 @@ class DepthEncoder(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, depth: Tensor, mask: Tensor) -> list[Tensor]:
+        return self.features(depth, mask)[1]
+
+    def features(self, depth: Tensor, mask: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """``(stem output (B, c0, H, W), the five stage outputs)``: the stem feeds the full-resolution skip."""
         x, m = self.stem(depth, mask)
-        feats = []
+        stem, feats = x, []
         for stage in self.stages:
             x, m = stage(x, m)
             feats.append(x)
-        return feats
+        return stem, feats
 
     def forward_with_masks(self, depth: Tensor, mask: Tensor) -> list[tuple[Tensor, Tensor]]:
         """Like :meth:`forward` but returns ``(features, mask)`` of the stem and of every stage."""
@@ -305,11 +314,16 @@ class Decoder(nn.Module):
     Args:
         skip_channels: channels of the skips at 1/2, 1/4, 1/8, 1/16, 1/32 (the last is the input).
         channels: output widths of the up-sampling blocks to 1/16, 1/8, 1/4, 1/2, 1.
+        full_channels: channels of an optional full-resolution skip concatenated after the last
+            up-sampling (Ma et al. 2019 concatenate their full-resolution ``conv1`` features there);
+            0: none.
 
-    ``forward(skips)`` returns sigmoid maps at 1, 1/2, 1/4, 1/8 (finest first), each (B, 1, h, w).
+    ``forward(skips, full=None)`` returns sigmoid maps at 1, 1/2, 1/4, 1/8 (finest first), each
+    (B, 1, h, w); ``full`` is the (B, full_channels, H, W) full-resolution skip.
     """
 
-    def __init__(self, skip_channels: tuple[int, ...], channels: tuple[int, ...] = (256, 128, 64, 32, 16)) -> None:
+    def __init__(self, skip_channels: tuple[int, ...], channels: tuple[int, ...] = (256, 128, 64, 32, 16),
+                 full_channels: int = 0) -> None:
         super().__init__()
         if len(skip_channels) != 5 or len(channels) != 5:
             raise ValueError(f"skip_channels, channels: expected 5 each, got {skip_channels}, {channels}")
@@ -318,19 +332,30 @@ class Decoder(nn.Module):
             ups.append(_up_block(in_ch, out_ch))
             in_ch = out_ch + (skip_channels[3 - i] if i < 4 else 0)
         self.ups = nn.ModuleList(ups)
+        self.full_channels = int(full_channels)
         head_in = [channels[1] + skip_channels[2], channels[2] + skip_channels[1], channels[3] + skip_channels[0],
-                   channels[4]]  # at 1/8, 1/4, 1/2, 1
+                   channels[4] + self.full_channels]  # at 1/8, 1/4, 1/2, 1
         self.heads = nn.ModuleList(nn.Conv2d(c, 1, 3, 1, 1) for c in head_in)
 
-    def forward(self, skips: list[Tensor]) -> list[Tensor]:
+    def logits(self, skips: list[Tensor], full: Tensor | None = None) -> list[Tensor]:
+        """The heads' pre-sigmoid outputs at 1, 1/2, 1/4, 1/8 (finest first)."""
+        if (full is None) != (self.full_channels == 0) or (full is not None and full.shape[1] != self.full_channels):
+            raise ValueError(f"full: expected a (B, {self.full_channels}, H, W) full-resolution skip"
+                             f"{' (or None)' if not self.full_channels else ''}, got "
+                             f"{None if full is None else tuple(full.shape)}")
         x, outs = skips[4], []
         for i, up in enumerate(self.ups):
             x = up(x)
             if i < 4:
                 x = torch.cat([x, skips[3 - i]], dim=1)
+            elif full is not None:
+                x = torch.cat([x, full], dim=1)
             if i >= 1:
-                outs.append(torch.sigmoid(self.heads[i - 1](x)))
+                outs.append(self.heads[i - 1](x))
         return outs[::-1]
+
+    def forward(self, skips: list[Tensor], full: Tensor | None = None) -> list[Tensor]:
+        return [torch.sigmoid(z) for z in self.logits(skips, full)]
 
 
 # ----------------------------------------------------------------------------- SelfDeco
@@ -347,35 +372,75 @@ class SelfDeco(nn.Module):
         guide_channels: channels of the PAC guidance features.
         pac_kernel_size: PAC kernel size.
         init_depth: if given, the output biases start at this depth (:meth:`init_output_depth`).
+        full_res: the decoder's full-resolution skip (Ma et al. 2019): the depth encoder's stem output
+            and a 3x3 convolution of the input image (``full_res_channels = 2 * 16 * width``, half each;
+            ``1e-1d``: only the image part), concatenated before the finest head.
+        prior: beyond the paper -- ``None`` (the paper: the sigmoid *is* the inverse depth) or a classical
+            fill of the sparse input (``"linear"``, ``"nearest"``, :func:`selfdeco_lite.baselines.fill`)
+            that the network *corrects*: its log-depth is a fifth input channel of the RGB encoder (4th of
+            RGB) and of the full-resolution skip, and each head's sigmoid ``sigma`` gives a bounded
+            multiplicative residual (below). The untrained network outputs exactly the fill.
+        prior_bound: ``b``, the largest log-factor the residual can apply (``exp(1) = 2.7x``).
 
-    ``forward(rgb (B, 3, H, W) in [0, 1], sparse (B, 1, H, W) metres, 0 = none)`` returns
+    With a prior, at scale ``s`` (fill ``P_s`` = the fill area-averaged to that scale):
+
+    .. math:: D_s = P_s \\, \\exp\\big(b\\,(2\\sigma_s - 1)\\big), \\qquad
+              d_s = \\mathrm{clamp}(1 / D_s, 1/D_{max}, 1/D_{min})
+
+    so ``sigma = 0.5`` (the zero-initialised heads) reproduces the fill and the inverse depth is still
+    produced through a sigmoid.
+
+    ``forward(rgb (B, 3, H, W) in [0, 1], sparse (B, 1, H, W) metres, 0 = none, fill=None)`` returns
     ``{"inv_depth": [4 maps (B, 1, ceil(H/s), ceil(W/s)), s = 1, 2, 4, 8], "depth": (B, 1, H, W)}``,
-    inverse depth in ``[1/max_depth, 1/min_depth]`` and ``depth = 1 / inv_depth[0]`` in metres.
+    inverse depth in ``[1/max_depth, 1/min_depth]`` and ``depth = 1 / inv_depth[0]`` in metres; with a
+    prior also ``"fill"`` (B, 1, H, W). ``fill`` may be passed in (e.g. computed by the data loader);
+    otherwise it is computed from ``sparse`` on the CPU.
     """
 
     def __init__(self, variant: str = "2es-1dp", encoder: str = "resnet34", min_depth: float = 0.1,
                  max_depth: float = 10.0, width: float = 1.0, guide_channels: int = 16,
-                 pac_kernel_size: int = 3, init_depth: float | None = None) -> None:
+                 pac_kernel_size: int = 3, init_depth: float | None = None, full_res: bool = True,
+                 prior: str | None = None, prior_bound: float = 1.0) -> None:
         super().__init__()
+        from .baselines import FILLS
+
         if variant not in VARIANTS:
             raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         if not 0 < min_depth < max_depth:
             raise ValueError(f"min_depth, max_depth: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
+        if prior is not None and prior not in FILLS:
+            raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
+        if prior is not None and init_depth is not None:
+            raise ValueError("init_depth: a model with a prior starts at the fill; init_depth must be None")
+        if not prior_bound > 0:
+            raise ValueError(f"prior_bound: expected a positive log-factor, got {prior_bound}")
         self.variant, self.min_depth, self.max_depth, self.width = variant, float(min_depth), float(max_depth), width
-        self.rgb_encoder = ResNetEncoder(encoder, 4 if variant == "1e-1d" else 3, width)
+        self.prior, self.prior_bound, self.full_res = prior, float(prior_bound), bool(full_res)
+        extra = 1 if prior is not None else 0
+        self.rgb_encoder = ResNetEncoder(encoder, (4 if variant == "1e-1d" else 3) + extra, width)
         rgb_ch = self.rgb_encoder.channels
         self.depth_encoder, self.fusion = None, None
         skip_ch = rgb_ch
+        d_ch = tuple(_scaled(c, width) for c in (16, 32, 64, 128, 256, 256))
         if variant != "1e-1d":
-            d_ch = tuple(_scaled(c, width) for c in (16, 32, 64, 128, 256, 256))
             self.depth_encoder = DepthEncoder(d_ch, sparse=variant != "2e-1d")
             skip_ch = tuple(r + d for r, d in zip(rgb_ch, self.depth_encoder.channels))
             if variant == "2es-1dp":
                 self.fusion = nn.ModuleList(PacFusion(d, r, guide_channels, pac_kernel_size)
                                             for d, r in zip(self.depth_encoder.channels, rgb_ch))
-        self.decoder = Decoder(skip_ch, tuple(_scaled(c, width) for c in (256, 128, 64, 32, 16)))
+        full_ch = 0
+        self.rgb_full = None
+        if full_res:
+            self.rgb_full = nn.Sequential(nn.Conv2d(self.rgb_encoder.in_channels, d_ch[0], 3, 1, 1, bias=False),
+                                          nn.BatchNorm2d(d_ch[0]), nn.ReLU(inplace=True))
+            full_ch = d_ch[0] + (d_ch[0] if self.depth_encoder is not None else 0) + extra
+        self.decoder = Decoder(skip_ch, tuple(_scaled(c, width) for c in (256, 128, 64, 32, 16)), full_ch)
         if init_depth is not None:
             self.init_output_depth(init_depth)
+        if prior is not None:  # start exactly at the fill: sigma = 0.5 everywhere
+            for head in self.decoder.heads:
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
         self.register_buffer("rgb_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -388,6 +453,8 @@ class SelfDeco(nn.Module):
         ``sigma = (1/depth - 1/max) / (1/min - 1/max)`` and the bias is its logit (beyond the paper; it
         makes short CPU runs count).
         """
+        if self.prior is not None:
+            raise ValueError("init_output_depth: a model with a prior starts at the fill")
         if not self.min_depth < depth < self.max_depth:
             raise ValueError(f"init_depth: expected a depth inside ({self.min_depth}, {self.max_depth}) m, got {depth}")
         lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
@@ -395,7 +462,7 @@ class SelfDeco(nn.Module):
         for head in self.decoder.heads:
             head.bias.fill_(float(np.log(s / (1 - s))))
 
-    def _check_inputs(self, rgb: Tensor, sparse: Tensor) -> None:
+    def _check_inputs(self, rgb: Tensor, sparse: Tensor, fill: Tensor | None) -> None:
         if not isinstance(rgb, Tensor) or rgb.dim() != 4 or rgb.shape[1] != 3:
             raise ValueError(f"rgb: expected shape (B, 3, H, W), got {getattr(rgb, 'shape', type(rgb).__name__)}")
         if not isinstance(sparse, Tensor) or sparse.dim() != 4 or sparse.shape[1] != 1:
@@ -404,9 +471,30 @@ class SelfDeco(nn.Module):
         if sparse.shape[0] != rgb.shape[0] or sparse.shape[2:] != rgb.shape[2:]:
             raise ValueError(f"sparse: expected shape ({rgb.shape[0]}, 1, {rgb.shape[2]}, {rgb.shape[3]}) to match "
                              f"rgb, got {tuple(sparse.shape)}")
+        if fill is not None:
+            if self.prior is None:
+                raise ValueError("fill: this model has no prior (prior=None); pass no fill")
+            if not isinstance(fill, Tensor) or fill.shape != sparse.shape:
+                raise ValueError(f"fill: expected shape {tuple(sparse.shape)} like sparse, got "
+                                 f"{getattr(fill, 'shape', type(fill).__name__)}")
 
-    def forward(self, rgb: Tensor, sparse: Tensor) -> dict[str, Tensor | list[Tensor]]:
-        self._check_inputs(rgb, sparse)
+    def compute_fill(self, sparse: Tensor) -> Tensor:
+        """The prior's classical fill of ``sparse`` (B, 1, H, W) metres, per image on the CPU -> (B, 1, H, W)."""
+        from .baselines import fill as classical_fill
+
+        if self.prior is None:
+            raise ValueError("compute_fill: this model has no prior")
+        maps = []
+        for s in sparse[:, 0].detach().cpu().numpy():
+            if not (s > 0).any():
+                raise ValueError("sparse: an image without any measurement; a prior model needs at least one point")
+            maps.append(torch.from_numpy(classical_fill(s, self.prior)))
+        return torch.stack(maps)[:, None].to(device=sparse.device, dtype=sparse.dtype)
+
+    def forward(self, rgb: Tensor, sparse: Tensor, fill: Tensor | None = None) -> dict[str, Tensor | list[Tensor]]:
+        self._check_inputs(rgb, sparse, fill)
+        if self.prior is not None and fill is None:
+            fill = self.compute_fill(sparse)
         h, w = rgb.shape[2:]
         ph, pw = -h % PAD_MULTIPLE, -w % PAD_MULTIPLE
         if ph or pw:  # bottom/right padding; replicate the image, no measurements in the padding
@@ -415,20 +503,42 @@ class SelfDeco(nn.Module):
         x_rgb = (rgb - self.rgb_mean) / self.rgb_std
         mask = (sparse > 0).to(sparse.dtype)
         x_d = sparse / self.max_depth
+        x_in = torch.cat([x_rgb, x_d], dim=1) if self.depth_encoder is None else x_rgb
+        log_fill = None
+        if fill is not None:
+            fill_p = F.pad(fill, (0, pw, 0, ph), mode="replicate") if (ph or pw) else fill
+            log_fill = torch.log(fill_p.clamp(self.min_depth, self.max_depth))
+            x_in = torch.cat([x_in, log_fill], dim=1)
+        f_rgb = self.rgb_encoder(x_in)
+        full = None
         if self.depth_encoder is None:
-            skips = self.rgb_encoder(torch.cat([x_rgb, x_d], dim=1))
+            skips = f_rgb
+            if self.rgb_full is not None:
+                full = self.rgb_full(x_in)
         else:
-            f_rgb = self.rgb_encoder(x_rgb)
-            f_d = self.depth_encoder(x_d, mask)
+            stem, f_d = self.depth_encoder.features(x_d, mask)
             if self.fusion is not None:
                 f_d = [fuse(d, r) for fuse, d, r in zip(self.fusion, f_d, f_rgb)]
             skips = [torch.cat([r, d], dim=1) for r, d in zip(f_rgb, f_d)]
+            if self.rgb_full is not None:
+                full = torch.cat([self.rgb_full(x_in), stem], dim=1)
+        if full is not None and log_fill is not None:
+            full = torch.cat([full, log_fill], dim=1)
         inv = []
-        for i, sig in enumerate(self.decoder(skips)):
+        lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
+        for i, z in enumerate(self.decoder.logits(skips, full)):
             s = 2 ** i
-            inv.append(sigmoid_to_inv_depth(sig[:, :, :math.ceil(h / s), :math.ceil(w / s)],
-                                            self.min_depth, self.max_depth))
-        return {"inv_depth": inv, "depth": 1.0 / inv[0]}
+            sig = torch.sigmoid(z)
+            if log_fill is None:
+                d = sigmoid_to_inv_depth(sig, self.min_depth, self.max_depth)
+            else:
+                log_p = log_fill if s == 1 else torch.log(F.avg_pool2d(log_fill.exp(), s))
+                d = torch.exp(-(log_p + self.prior_bound * (2 * sig - 1))).clamp(lo, hi)
+            inv.append(d[:, :, :math.ceil(h / s), :math.ceil(w / s)])
+        out = {"inv_depth": inv, "depth": 1.0 / inv[0]}
+        if fill is not None:
+            out["fill"] = fill
+        return out
 
     def extra_repr(self) -> str:
         return (f"variant={self.variant!r}, encoder={self.rgb_encoder.name!r}, width={self.width}, "

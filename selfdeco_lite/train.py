@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from . import io
 from .data import AugmentConfig, SequenceDataset, collate
 
-__all__ = ["CPU_RECIPE", "TrainConfig", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
+__all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
            "load_checkpoint", "build_model", "load_model", "ModelPredictor", "load_predictor"]
 
 
@@ -53,47 +53,79 @@ class NonFiniteLossError(RuntimeError):
     """The loss became NaN or inf; the last good checkpoint is left as it was."""
 
 
+def _f(default, help: str, **meta):
+    """A :class:`TrainConfig` field with its command-line help (the CLI flags are generated from these)."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: default, metadata={"help": help, **meta})
+    return field(default=default, metadata={"help": help, **meta})
+
+
 @dataclass
 class TrainConfig:
-    """Everything that defines a training run (saved as ``RUN/config.json``)."""
+    """Everything that defines a training run (saved as ``RUN/config.json``).
 
-    data: str = ""
-    out: str = "runs/train"
-    val_data: str | None = None  # sequence folders with gt/ for validation metrics; None: no validation
-    mode: str = "self"  # self | ma2019 | supervised
-    variant: str = "2es-1dp"
-    encoder: str = "resnet34"
-    width: float = 1.0
-    min_depth: float = 0.1
-    max_depth: float = 10.0
-    init_depth: float | None = None  # start the output at this depth (beyond the paper; CPU recipe: 3 m)
-    imagenet_weights: str | None = None
-    size: tuple[int, int] | None = None  # (W, H) training size; None: stored size
-    offsets: tuple[int, ...] = (-1, 1)
-    pose: str = "pnp"  # pnp | gt
-    pnp_method: str = "xfeat"
-    augment: bool = True
-    batch_size: int = 16
-    steps: int | None = None  # total optimiser steps; overrides epochs
-    epochs: int = 30
-    lr: float = 1e-4
-    lr_halve_every: int = 10  # epochs (or steps when lr_schedule_unit == "step")
-    lr_schedule_unit: str = "epoch"
-    betas: tuple[float, float] = (0.9, 0.999)
-    lambda_d: float = 1e-3
-    lambda_s: float = 0.1
-    alpha: float = 0.85
-    depth_reduction: str = "sum"  # the paper: a sum over measured pixels
-    seed: int = 0
-    num_workers: int = 0
-    device: str = "auto"  # auto | cpu | cuda | cuda:N
-    log_every: int = 10
-    checkpoint_every: int = 100  # steps; a checkpoint is also written at the end
-    val_every: int = 0  # steps; 0: once per epoch
-    time_limit: float | None = None  # seconds of training after which to stop (and checkpoint); None: no limit
-    progress: bool = True
+    The defaults are the paper's recipe; :data:`RECIPES` holds the others. ``python -m selfdeco_lite
+    train`` generates one flag per field (``--field-name``) with its help and default from here.
+    """
+
+    data: str = _f("", "folder of sequence folders to train on")
+    out: str = _f("runs/train", "run folder: checkpoint.pt, config.json, log.csv, curves.png")
+    recipe: str = _f("paper", "the recipe whose values fill every field not set explicitly: paper (the paper's, "
+                     "for GPUs), cpu (minutes on a laptop CPU, beyond the paper), auto (paper on CUDA, cpu otherwise)",
+                     choices=("auto", "paper", "cpu"))
+    val_data: str | None = _f(None, "sequence folders with gt/ for validation metrics (each epoch or --val-every)")
+    mode: str = _f("self", "objective: self (SelfDeco), ma2019 (plain L1 photometric), supervised (L1 to gt/)",
+                   choices=("self", "ma2019", "supervised"))
+    variant: str = _f("2es-1dp", "network variant (paper Fig. 6)", choices=("1e-1d", "2e-1d", "2es-1d", "2es-1dp"))
+    encoder: str = _f("resnet34", "RGB encoder", choices=("resnet18", "resnet34"))
+    width: float = _f(1.0, "channel width multiplier of the whole network, e.g. 0.25 on a CPU")
+    min_depth: float = _f(0.1, "network output range, metres")
+    max_depth: float = _f(10.0, "network output range, metres (about 10 indoors, 90 for KITTI)")
+    init_depth: float | None = _f(None, "start the sigmoid output at this depth, metres (beyond the paper; none: "
+                                  "the sigmoid midpoint); must be none with a prior")
+    full_res: bool = _f(True, "the decoder's full-resolution skip (Ma et al. 2019)")
+    prior: str | None = _f(None, "beyond the paper: correct a classical fill of the sparse input (linear, nearest) "
+                           "instead of predicting depth from scratch; none: the paper's network", choices=("linear", "nearest"))
+    prior_bound: float = _f(1.0, "with a prior: the largest log-factor of the correction (exp(b) times the fill)")
+    imagenet_weights: str | None = _f(None, "torchvision-format ResNet state dict to initialise the RGB encoder")
+    size: tuple[int, int] | None = _f(None, "training size WxH (none: the stored size)", kind="size")
+    crop: tuple[int, int] | None = _f(None, "crop WxH after resizing: random when augmenting, centred otherwise "
+                                      "(none: no crop)", kind="size")
+    offsets: tuple[int, ...] = _f((-1, 1), "source frame offsets")
+    pose: str = _f("pnp", "relative poses: the cached PnP poses (python -m selfdeco_lite poses DATA) or poses.txt",
+                   choices=("pnp", "gt"))
+    pnp_method: str = _f("xfeat", "keypoint method of the PnP pose cache", aliases=("--method",))
+    augment: bool = _f(True, "flips, crops (with --crop), colour jitter and point hold-out (with --holdout)")
+    holdout: tuple[float, float] | None = _f(None, "beyond the paper: hide a random fraction in [LO, HI] of the "
+                                             "sparse points from the input; the depth loss still sees them (none: off)")
+    batch_size: int = _f(16, "batch size per process")
+    steps: int | None = _f(None, "total optimiser steps (overrides --epochs)", group="length")
+    epochs: int = _f(30, "total epochs", group="length")
+    lr: float = _f(1e-4, "initial learning rate (Adam)")
+    lr_halve_every: int = _f(10, "halve the learning rate every N epochs (or steps, see --lr-schedule-unit)")
+    lr_schedule_unit: str = _f("epoch", "unit of --lr-halve-every", choices=("epoch", "step"), aliases=("--lr-unit",))
+    betas: tuple[float, float] = _f((0.9, 0.999), "Adam betas")
+    lambda_d: float = _f(1e-3, "sparse-depth weight")
+    lambda_s: float = _f(0.1, "smoothness weight")
+    alpha: float = _f(0.85, "SSIM weight of the photometric error")
+    lambda_p: float = _f(1.0, "photometric weight (0: the ablation without the photometric term)")
+    automask_tol: float = _f(1e-3, "auto-mask tolerance: a warped error must beat the identity error by this much")
+    depth_reduction: str = _f("sum", "sparse-depth term: sum over measured pixels (paper) or their mean",
+                              choices=("sum", "mean"))
+    seed: int = _f(0, "seed of the initialisation, data order and augmentation")
+    num_workers: int = _f(0, "DataLoader worker processes", aliases=("--workers",))
+    device: str = _f("auto", "auto, cpu, cuda or cuda:N")
+    log_every: int = _f(10, "steps between log rows")
+    checkpoint_every: int = _f(100, "steps between checkpoints (one is also written at the end)")
+    val_every: int = _f(0, "steps between validations; 0: once per epoch")
+    time_limit: float | None = _f(None, "seconds of training after which to stop and checkpoint (none: no limit)")
+    progress: bool = _f(True, "progress bar", aliases=("--quiet",))
 
     def validate(self) -> None:
+        from .baselines import FILLS
+
+        if self.recipe not in ("paper", "cpu"):
+            raise ValueError(f"recipe: expected paper or cpu after resolving auto, got {self.recipe!r}")
         if self.mode not in ("self", "ma2019", "supervised"):
             raise ValueError(f"mode: expected self, ma2019 or supervised, got {self.mode!r}")
         if self.pose not in ("pnp", "gt"):
@@ -102,20 +134,53 @@ class TrainConfig:
             raise ValueError(f"lr_schedule_unit: expected epoch or step, got {self.lr_schedule_unit!r}")
         if self.batch_size < 1 or (self.steps is not None and self.steps < 1) or self.epochs < 1:
             raise ValueError("batch_size, steps and epochs must be positive")
+        if self.prior is not None and self.prior not in FILLS:
+            raise ValueError(f"prior: expected none or one of {FILLS}, got {self.prior!r}")
+        if self.prior is not None and self.init_depth is not None:
+            raise ValueError("init_depth: a model with a prior starts at its fill; set init_depth to none")
+        if self.holdout is not None and not 0 <= self.holdout[0] <= self.holdout[1] < 1:
+            raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"time_limit: expected a positive number of seconds, got {self.time_limit}")
         if not self.data:
             raise ValueError("data: a folder of sequence folders is required")
 
 
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
-                        lr_halve_every=400, init_depth=3.0, offsets=(-1, 1), log_every=10)
+                        lr_halve_every=400, init_depth=None, prior="linear", holdout=(0.1, 0.4), lambda_d=1e-2,
+                        offsets=(-1, 1), log_every=10)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
-``benchmarks/train_bench.py``: a quarter-width ResNet18 at the stored image size, a 10x larger learning
-rate halved every 400 steps, and the output starting at 3 m (a typical indoor depth) instead of the
-sigmoid midpoint (0.2 m). The paper's recipe (the :class:`TrainConfig` defaults) stays the one for GPUs."""
+``benchmarks/real_bench.py`` and ``benchmarks/train_bench.py``: a quarter-width ResNet18 at the stored
+image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the network
+learns to correct (``prior``), with a random 10-40 % of the sparse points held out of the input so the
+depth term teaches interpolation (``holdout``, ``lambda_d``). The paper's recipe (the :class:`TrainConfig`
+defaults) stays the one for GPUs."""
+
+RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
+"""Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""
 
 
-def load_config(path: str | Path | None = None, **overrides) -> TrainConfig:
-    """A :class:`TrainConfig` from a ``.toml`` / ``.json`` file, then ``overrides`` (``None`` values ignored)."""
+def resolve_recipe(recipe: str, device: str = "auto") -> str:
+    """``auto`` -> ``paper`` when the run will use CUDA, else ``cpu``; other names are returned unchanged."""
+    if recipe != "auto":
+        if recipe not in RECIPES:
+            raise ValueError(f"recipe: expected auto, {', '.join(RECIPES)}, got {recipe!r}")
+        return recipe
+    cuda = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
+    return "paper" if cuda else "cpu"
+
+
+_TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout")
+
+
+def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[str] = (), **overrides) -> TrainConfig:
+    """A :class:`TrainConfig`: the dataclass defaults, then its recipe's values, then a ``.toml`` /
+    ``.json`` file, then ``overrides`` (``None`` values ignored), then the fields named in ``clear``
+    set to ``None`` (the command line's ``--field none``).
+
+    The recipe is ``overrides["recipe"]``, else the file's ``recipe``, else ``paper``; ``auto`` is
+    resolved by :func:`resolve_recipe` for the run's ``device``, and the config stores the resolved name.
+    """
     values: dict = {}
     if path is not None:
         path = Path(path)
@@ -132,7 +197,13 @@ def load_config(path: str | Path | None = None, **overrides) -> TrainConfig:
     unknown = sorted(set(values) - names)
     if unknown:
         raise ValueError(f"unknown config keys {unknown}; known: {sorted(names)}")
-    for key in ("size", "offsets", "betas"):
+    recipe = resolve_recipe(str(values.get("recipe", "paper")), str(values.get("device", "auto")))
+    values = {**RECIPES[recipe], **values, "recipe": recipe}
+    bad = sorted(set(clear) - names)
+    if bad:
+        raise ValueError(f"clear: unknown config keys {bad}")
+    values.update({k: None for k in clear})
+    for key in _TUPLE_KEYS:
         if values.get(key) is not None:
             values[key] = tuple(values[key])
     cfg = TrainConfig(**values)
@@ -179,7 +250,8 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
     from .model import SelfDeco, load_imagenet_weights
 
     model = SelfDeco(variant=cfg.variant, encoder=cfg.encoder, min_depth=cfg.min_depth, max_depth=cfg.max_depth,
-                     width=cfg.width, init_depth=cfg.init_depth)
+                     width=cfg.width, init_depth=cfg.init_depth, full_res=cfg.full_res, prior=cfg.prior,
+                     prior_bound=cfg.prior_bound)
     if cfg.imagenet_weights:
         load_imagenet_weights(model, cfg.imagenet_weights)
     return model
@@ -246,14 +318,19 @@ class Trainer:
         random.seed(cfg.seed)
 
         pose = "gt" if cfg.pose == "gt" else "pnp"
-        self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, pose=pose,
-                                       pnp_method=cfg.pnp_method, augment=AugmentConfig() if cfg.augment else None,
-                                       with_gt=cfg.mode == "supervised", seed=cfg.seed)
+        augment = AugmentConfig(holdout=cfg.holdout) if cfg.augment else None
+        self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
+                                       pnp_method=cfg.pnp_method, augment=augment,
+                                       with_gt=cfg.mode == "supervised", seed=cfg.seed, fill=cfg.prior)
         self.val_dataset = None
         if cfg.val_data:
-            self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size, pose="gt" if pose == "gt" else _no_pose,
-                                               augment=None, with_gt=True, seed=cfg.seed)
+            self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size,
+                                               pose="gt" if pose == "gt" else _no_pose, augment=None, with_gt=True,
+                                               seed=cfg.seed, fill=cfg.prior)
         self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
+        if len(self.sampler) < cfg.batch_size:
+            raise ValueError(f"batch_size: {cfg.batch_size} is more than the {len(self.sampler)} training samples "
+                             f"per process (frames with all sources {cfg.offsets}); lower --batch-size or add data")
         self.steps_per_epoch = max(1, len(self.sampler) // cfg.batch_size)
         self.total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * self.steps_per_epoch
 
@@ -304,7 +381,7 @@ class Trainer:
         """Forward + the mode's loss for one batch (already on the device)."""
         from .losses import total_loss
 
-        out = self.net(batch["rgb_aug"], batch["sparse"])
+        out = self.net(batch["rgb_aug"], batch["sparse"], batch.get("fill"))
         cfg = self.cfg
         if cfg.mode == "supervised":
             gt = batch["gt"]
@@ -314,10 +391,11 @@ class Trainer:
         sources = list(batch["sources"].unbind(1))
         poses = list(batch["T_s_t"].unbind(1))
         ma = cfg.mode == "ma2019"
-        return total_loss(batch["rgb"], sources, poses, batch["pose_valid"], batch["K"], batch["sparse"],
-                          out["inv_depth"], lambda_d=cfg.lambda_d, lambda_s=cfg.lambda_s,
-                          alpha=0.0 if ma else cfg.alpha, automask=not ma, min_reproj=not ma,
-                          depth_reduction=cfg.depth_reduction)
+        return total_loss(batch["rgb"], sources, poses, batch["pose_valid"], batch["K"],
+                          batch.get("sparse_all", batch["sparse"]), out["inv_depth"], lambda_d=cfg.lambda_d,
+                          lambda_s=cfg.lambda_s, alpha=0.0 if ma else cfg.alpha, lambda_p=cfg.lambda_p,
+                          automask=not ma, min_reproj=not ma,
+                          depth_reduction=cfg.depth_reduction, automask_tol=cfg.automask_tol)
 
     def train_step(self, batch: dict) -> dict:
         """One optimiser step; raises :class:`NonFiniteLossError` before touching parameters or optimiser.
@@ -350,7 +428,8 @@ class Trainer:
         per_image = []
         for i in range(len(self.val_dataset)):
             item = self.val_dataset[i]
-            pred = self.model(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device))["depth"]
+            fill = item["fill"][None].to(self.device) if "fill" in item else None
+            pred = self.model(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device), fill)["depth"]
             per_image.append(depth_metrics(pred[0, 0].cpu(), item["gt"][0], min_depth=self.cfg.min_depth,
                                            max_depth=self.cfg.max_depth))
         return aggregate_metrics(per_image)
@@ -468,7 +547,7 @@ def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> to
     """The trained network of a checkpoint, in eval mode on ``device``."""
     ckpt = load_checkpoint(checkpoint, map_location=device)
     cfg = TrainConfig(**{**json.loads(ckpt["config"]), "imagenet_weights": None})
-    for key in ("size", "offsets", "betas"):
+    for key in _TUPLE_KEYS:
         if getattr(cfg, key) is not None:
             setattr(cfg, key, tuple(getattr(cfg, key)))
     model = build_model(cfg)

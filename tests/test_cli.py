@@ -63,7 +63,10 @@ def test_train_writes_a_checkpoint_with_a_state_dict(run, capsys):
     assert ckpt["step"] == 2
     state = ckpt["model"]
     assert isinstance(state, dict) and state and all(isinstance(v, torch.Tensor) for v in state.values())
-    SelfDeco("2es-1dp", encoder="resnet18", width=0.125).load_state_dict(state)  # the default variant, strict
+    cfg = json.loads((run / "config.json").read_text())
+    recipe = "paper" if torch.cuda.is_available() else "cpu"  # --recipe auto
+    assert cfg["recipe"] == recipe and cfg["prior"] == {"paper": None, "cpu": "linear"}[recipe]
+    SelfDeco("2es-1dp", encoder="resnet18", width=0.125, prior=cfg["prior"]).load_state_dict(state)  # strict
     for name in ("config.json", "log.csv", "curves.png"):
         assert (run / name).is_file(), name
     cfg = json.loads((run / "config.json").read_text())

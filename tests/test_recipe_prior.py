@@ -1,0 +1,285 @@
+"""Tests for the pieces that make short CPU training count (issue: the learned model must win).
+
+Recipes and the generated command line, the linear-fill baseline, the fill prior of the network, the
+decoder's full-resolution skip, SSIM next to invalid warped pixels, the photometric switch, point
+hold-out, multiplicative brightness jitter, crops reaching the dataset with exact K.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from selfdeco_lite import cli, synthetic, train
+from selfdeco_lite.baselines import linear_fill, make_baseline, nearest_fill
+from selfdeco_lite.data import AugmentConfig, SequenceDataset
+from selfdeco_lite.geometry import crop_intrinsics, resize_intrinsics
+from selfdeco_lite.losses import erode_valid, photometric, total_loss
+from selfdeco_lite.model import SelfDeco
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("recipe_data")
+    synthetic.write_synthetic_dataset(root, 1, frames=6, width=64, height=48)
+    return root
+
+
+# ----------------------------------------------------------------------------- linear fill
+
+
+def test_linear_fill_reproduces_a_plane_inside_the_hull_and_keeps_points():
+    rng = np.random.default_rng(0)
+    h, w = 30, 40
+    v, u = np.mgrid[0:h, 0:w]
+    plane = (2.0 + 0.03 * u - 0.02 * v).astype(np.float32)
+    sparse = np.zeros((h, w), np.float32)
+    idx = rng.choice(h * w, 60, replace=False)
+    sparse.flat[idx] = plane.flat[idx]
+    for corner in [(0, 0), (0, w - 1), (h - 1, 0), (h - 1, w - 1)]:  # hull = the whole image
+        sparse[corner] = plane[corner]
+    out = linear_fill(sparse)
+    assert out.dtype == np.float32 and out.shape == (h, w)
+    np.testing.assert_allclose(out, plane, atol=1e-5)
+    nn = nearest_fill(sparse)
+    assert np.abs(nn - plane).max() > 0.05  # the nearest fill is piecewise constant: it cannot
+
+
+def test_linear_fill_outside_the_hull_and_degenerate_inputs_fall_back_to_nearest():
+    s = np.zeros((20, 30), np.float32)
+    s[5, 5], s[5, 15], s[15, 10] = 1.0, 2.0, 3.0
+    out = linear_fill(s)
+    outside = (0, 29)
+    assert out[outside] == nearest_fill(s)[outside]
+    assert out[5, 10] == pytest.approx(1.5, abs=1e-5)  # on the edge between the first two points
+    line = np.zeros((10, 10), np.float32)
+    line[3, 1], line[3, 5], line[3, 8] = 1.0, 2.0, 4.0  # collinear: no triangle
+    np.testing.assert_array_equal(linear_fill(line), nearest_fill(line))
+    with pytest.raises(ValueError, match="no measured pixel"):
+        linear_fill(np.zeros((4, 4), np.float32))
+    assert make_baseline("linear")(None, s, None).shape == s.shape
+
+
+# ----------------------------------------------------------------------------- network
+
+
+def _inputs(b=2, h=40, w=56, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.rand(b, 3, h, w, generator=g)
+    sparse = torch.zeros(b, 1, h, w)
+    sparse[:, :, 2::6, 3::7] = 1 + 3 * torch.rand(b, 1, len(range(2, h, 6)), len(range(3, w, 7)), generator=g)
+    return rgb, sparse
+
+
+@pytest.mark.parametrize("variant", ["1e-1d", "2es-1dp"])
+def test_untrained_prior_model_outputs_exactly_the_fill(variant):
+    torch.manual_seed(0)
+    model = SelfDeco(variant, "resnet18", width=0.25, prior="linear").eval()
+    rgb, sparse = _inputs()
+    out = model(rgb, sparse)
+    expected = torch.stack([torch.from_numpy(linear_fill(s[0].numpy())) for s in sparse])[:, None]
+    torch.testing.assert_close(out["fill"], expected)
+    torch.testing.assert_close(out["depth"], expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(model(rgb, sparse, expected)["depth"], out["depth"])  # a given fill == computed
+
+
+def test_prior_correction_is_bounded_and_trainable():
+    torch.manual_seed(0)
+    model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="nearest", prior_bound=0.5)
+    for head in model.decoder.heads:  # push every sigmoid to saturation
+        torch.nn.init.constant_(head.bias, 50.0)
+    rgb, sparse = _inputs()
+    out = model(rgb, sparse)
+    torch.testing.assert_close(out["depth"], out["fill"] * math.exp(0.5), rtol=1e-5, atol=1e-5)
+    model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")
+    model(rgb, sparse)["depth"].mean().backward()
+    assert model.decoder.heads[-1].weight.grad.abs().sum() > 0  # zero-initialised (the finest head), but it learns
+
+
+def test_prior_argument_errors():
+    with pytest.raises(ValueError, match="prior"):
+        SelfDeco("2es-1d", prior="bilinear")
+    with pytest.raises(ValueError, match="init_depth"):
+        SelfDeco("2es-1d", prior="linear", init_depth=3.0)
+    rgb, sparse = _inputs(b=1)
+    with pytest.raises(ValueError, match="no prior"):
+        SelfDeco("2es-1d", "resnet18", width=0.25)(rgb, sparse, sparse)
+    with pytest.raises(ValueError, match="fill: expected shape"):
+        SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")(rgb, sparse, sparse[..., :-1])
+    with pytest.raises(ValueError, match="without any measurement"):
+        SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")(rgb, torch.zeros_like(sparse))
+
+
+@pytest.mark.parametrize("variant, expected", [("1e-1d", 4), ("2e-1d", 8), ("2es-1dp", 8)])
+def test_decoder_has_a_full_resolution_skip(variant, expected):
+    model = SelfDeco(variant, "resnet18", width=0.25).eval()
+    assert model.decoder.full_channels == expected  # 16 x 0.25 image channels (+ as many stem channels)
+    seen = {}
+    model.decoder.heads[-1].register_forward_hook(lambda m, i, o: seen.setdefault("x", i[0]))
+    rgb, sparse = _inputs(b=1, h=64, w=64)
+    model(rgb, sparse)
+    assert seen["x"].shape[-2:] == (64, 64) and seen["x"].shape[1] == 4 + expected
+    assert SelfDeco(variant, "resnet18", width=0.25, full_res=False).decoder.full_channels == 0
+    with pytest.raises(ValueError, match="full-resolution skip"):
+        model.decoder.logits([torch.zeros(1)] * 5, None)
+
+
+def test_full_resolution_features_reach_the_finest_head():
+    torch.manual_seed(0)
+    model = SelfDeco("2es-1d", "resnet18", width=0.25).eval()
+    rgb, sparse = _inputs(b=1, h=64, w=64)
+    base = model(rgb, sparse)["inv_depth"][0]
+    with torch.no_grad():
+        model.rgb_full[0].weight.mul_(3.0)  # only the full-resolution branch changes
+    changed = model(rgb, sparse)["inv_depth"]
+    assert (changed[0] - base).abs().max() > 1e-4
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def test_erode_valid_and_ssim_next_to_invalid_pixels():
+    valid = torch.ones(1, 1, 6, 8, dtype=torch.bool)
+    valid[..., 5:] = False
+    er = erode_valid(valid)
+    assert er[..., :4].all() and not er[..., 4:].any()
+    assert er.dtype == torch.bool and er.shape == valid.shape
+
+
+def test_a_perfect_warp_with_out_of_view_pixels_has_no_photometric_error():
+    """Fronto-parallel plane at 2 m, x-translation moving every pixel exactly 3 px: the warp is exact
+    wherever it is in view; SSIM must not read the zero-filled out-of-view neighbours."""
+    g = torch.Generator().manual_seed(0)
+    h, w, shift, depth = 24, 32, 3, 2.0
+    target = torch.rand(1, 3, h, w, generator=g)
+    source = torch.rand(1, 3, h, w, generator=g)
+    source[..., shift:] = target[..., :-shift]  # source(u + 3) = target(u)
+    f = 20.0
+    K = torch.tensor([[[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]]])
+    T = torch.eye(4)[None].clone()
+    T[0, 0, 3] = shift * depth / f
+    inv = torch.full((1, 1, h, w), 1 / depth)
+    _, parts = total_loss(target, [source], [T], None, K, torch.zeros(1, 1, h, w), [inv],
+                          automask=False, lambda_s=0.0)
+    assert float(parts["photo"]) < 1e-5
+    # the pixels next to the out-of-view columns would count 0.3+ without the erosion
+    err = photometric(torch.cat([target[..., :-shift], torch.zeros(1, 3, h, shift)], -1), target)
+    assert float(err[..., w - shift - 1].mean()) > 0.05
+
+
+def test_lambda_p_zero_switches_the_photometric_term_off(data_root):
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out="unused", size=(64, 48), pose="gt",
+                            batch_size=2, lambda_p=0.0, progress=False)
+    tr = train.Trainer.__new__(train.Trainer)  # only the loss, no run folder
+    tr.cfg = cfg
+    ds = SequenceDataset(data_root, pose="gt", fill="linear")
+    batch = {k: v for k, v in train.collate([ds[0], ds[1]]).items()}
+    model = train.build_model(cfg)
+    tr.net = model
+    loss, parts = tr.loss(batch)
+    assert float(parts["photo"]) == 0.0 and torch.isfinite(loss)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def test_holdout_hides_a_fraction_of_points_from_the_input_only(data_root):
+    aug = AugmentConfig(flip=False, crop=False, brightness=0, contrast=0, saturation=0, hue=0, holdout=(0.2, 0.4))
+    ds = SequenceDataset(data_root, pose="gt", augment=aug, fill="linear", seed=3)
+    item = ds[1]
+    s_in, s_all = item["sparse"][0], item["sparse_all"][0]
+    n_all, n_in = int((s_all > 0).sum()), int((s_in > 0).sum())
+    assert 0.6 * n_all - 1 <= n_in <= 0.8 * n_all + 1
+    assert torch.equal(s_in[s_in > 0], s_all[s_in > 0])  # kept points unchanged
+    torch.testing.assert_close(item["fill"][0], torch.from_numpy(linear_fill(s_in.numpy())))  # fill of the input
+    assert torch.equal(ds[1]["sparse"], s_in[None])  # a function of (seed, epoch, index)
+    plain = SequenceDataset(data_root, pose="gt")[1]
+    assert torch.equal(plain["sparse"], plain["sparse_all"]) and "fill" not in plain
+    with pytest.raises(ValueError, match="holdout"):
+        SequenceDataset(data_root, pose="gt", augment=AugmentConfig(holdout=(0.5, 1.0)))
+
+
+def test_brightness_jitter_is_a_factor(data_root):
+    aug = AugmentConfig(flip=False, crop=False, brightness=0.2, contrast=0, saturation=0, hue=0)
+    ds = SequenceDataset(data_root, pose="gt", augment=aug)
+    for i in range(3):
+        item = ds[i]
+        x, y = item["rgb"], item["rgb_aug"]
+        ok = (x > 0.05) & (y < 0.999) & (y > 0.001)
+        ratio = y[ok] / x[ok]
+        assert 0.8 - 1e-5 <= float(ratio.mean()) <= 1.2 + 1e-5
+        assert float(ratio.std()) < 1e-4  # one factor for the whole image, not an offset
+
+
+def test_crop_reaches_the_dataset_with_exact_intrinsics(data_root, tmp_path):
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+                            crop=(48, 32), pose="gt", batch_size=2, progress=False, augment=False)
+    tr = train.Trainer(cfg)
+    assert tr.dataset.crop == (48, 32)
+    item = tr.dataset[0]
+    assert item["rgb"].shape == (3, 32, 48) and item["fill"].shape == (1, 32, 48)
+    seq = tr.dataset.sequences[0]
+    K = crop_intrinsics(resize_intrinsics(seq.K, seq.image_size, (48, 64)), (48 - 32) // 2, (64 - 48) // 2)
+    np.testing.assert_allclose(item["K"].numpy(), K, rtol=1e-6)
+
+
+def test_batch_larger_than_the_data_is_a_clear_error(data_root, tmp_path):
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+                            pose="gt", batch_size=5, progress=False)
+    with pytest.raises(ValueError, match="batch_size: 5 is more than the 4 training samples"):
+        train.Trainer(cfg)
+
+
+# ----------------------------------------------------------------------------- recipes and the CLI
+
+
+def test_cli_flags_are_exactly_the_config_fields():
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._group_actions[0])))
+    t = sub.choices["train"]
+    dests = {a.dest for a in t._actions} - {"help", "data", "out", "config", "resume"}
+    fields = {f.name for f in dataclasses.fields(train.TrainConfig)} - {"data", "out"}
+    assert dests == fields
+    help_text = t.format_help()
+    for f in dataclasses.fields(train.TrainConfig):
+        if f.name not in ("data", "out", "recipe"):
+            shown = "none" if f.default is None else (" ".join(map(str, f.default)) if isinstance(f.default, tuple)
+                                                      else str(f.default))
+            assert f"default: {shown}" in " ".join(help_text.split()), f.name
+    assert "cpu recipe: linear" in " ".join(help_text.split())
+
+
+def test_recipe_auto_follows_the_device(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert train.resolve_recipe("auto") == "paper"
+    assert train.resolve_recipe("auto", "cpu") == "cpu"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert train.resolve_recipe("auto") == "cpu" and train.resolve_recipe("auto", "cuda:1") == "paper"
+    cfg = train.load_config(data="d", recipe="auto")
+    assert cfg.recipe == "cpu" and cfg.prior == "linear" and cfg.width == 0.25
+    cfg = train.load_config(data="d", recipe="cpu", width=0.5)  # explicit values win over the recipe
+    assert cfg.width == 0.5 and cfg.encoder == "resnet18"
+    assert train.load_config(data="d").recipe == "paper" and train.load_config(data="d").prior is None
+    with pytest.raises(ValueError, match="recipe"):
+        train.load_config(data="d", recipe="gpu")
+
+
+def test_cli_train_uses_the_recipe_and_none_clears_a_field(data_root, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "run"
+    code = cli.main(["train", str(data_root), "--out", str(out), "--steps", "1", "--size", "64x48", "--pose", "gt",
+                     "--batch-size", "2", "--quiet", "--prior", "none", "--holdout", "none", "--init-depth", "3",
+                     "--crop", "48x32", "--no-full-res"])
+    assert code == 0
+    assert "recipe: cpu" in capsys.readouterr().out
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["recipe"] == "cpu" and cfg["prior"] is None and cfg["holdout"] is None and cfg["init_depth"] == 3.0
+    assert cfg["crop"] == [48, 32] and cfg["full_res"] is False and cfg["width"] == 0.25
+    with pytest.raises(SystemExit):
+        cli.main(["train", str(data_root), "--out", str(out), "--holdout", "0.1"])
