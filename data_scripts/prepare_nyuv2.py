@@ -134,8 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--what", default="labeled", help="comma-separated steps: labeled, sequences (default labeled)")
     p.add_argument("--samples", type=int, default=500, help="sequences: sparse points per frame (default 500)")
     p.add_argument("--seed", type=int, default=0, help="sequences: sampling seed (default 0)")
-    p.add_argument("--size", choices=("native", "crop"), default="native",
-                   help="sequences: native 480x640 (the paper's training size, default) or the 228x304 crop")
+    p.add_argument("--size", choices=("native", "crop"), default="crop",
+                   help="sequences: the 228x304 crop of the evaluation protocol (default: the same point density "
+                        "as the test) or native 480x640")
     p.add_argument("--scenes", nargs="*", default=None, metavar="SCENE", help="sequences: only these scenes")
     p.add_argument("--max-frames", type=int, default=None, help="sequences: at most N frames per scene")
     p.add_argument("--mirror", default=None, metavar="URL",

@@ -21,7 +21,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-__all__ = ["DIAMOND_KERNEL_5", "nearest_fill", "linear_fill", "fill", "FILLS", "ip_basic", "Baseline", "make_baseline", "BASELINES"]
+__all__ = ["DIAMOND_KERNEL_5", "nearest_fill", "linear_fill", "fill", "prior_maps", "FILLS", "ip_basic", "Baseline", "make_baseline", "BASELINES"]
 
 DIAMOND_KERNEL_5 = np.array(
     [[0, 0, 1, 0, 0],
@@ -115,6 +115,27 @@ def nearest_fill(sparse: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- linear (Delaunay)
 
 
+def _delaunay(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation over the Delaunay triangulation of the measured pixels of ``s`` (checked).
+
+    Returns ``(values (H, W) float64, inside (H, W) bool)``; ``inside`` marks the pixels in some
+    triangle (the convex hull of the points); all false with fewer than three non-collinear points.
+    """
+    import matplotlib.tri as mtri
+
+    h, w = s.shape
+    v, u = np.nonzero(s)
+    if len(u) < 3:
+        return np.zeros((h, w)), np.zeros((h, w), dtype=bool)
+    try:
+        tri = mtri.Triangulation(u.astype(np.float64), v.astype(np.float64))
+    except (RuntimeError, ValueError):  # all points collinear: Qhull finds no triangle
+        return np.zeros((h, w)), np.zeros((h, w), dtype=bool)
+    gu, gv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    z = mtri.LinearTriInterpolator(tri, s[v, u].astype(np.float64))(gu, gv)
+    return np.ma.getdata(z), ~np.ma.getmaskarray(z)
+
+
 def linear_fill(sparse: np.ndarray) -> np.ndarray:
     """Piecewise-linear interpolation of the measured depths over their Delaunay triangulation.
 
@@ -135,25 +156,14 @@ def linear_fill(sparse: np.ndarray) -> np.ndarray:
     Convention: pixel centres at integer ``(u, v)``. Uses matplotlib's triangulation (Qhull) and
     triangle finder; about 12 ms for 500 points at 270x180 on one core.
     """
-    import matplotlib.tri as mtri
-
     s = _check_sparse(sparse)
+    values, inside = _delaunay(s)
     near = s.reshape(-1)[_nearest_index(s > 0)].reshape(s.shape)
-    v, u = np.nonzero(s)
-    if len(u) < 3:
-        return near
-    try:
-        tri = mtri.Triangulation(u.astype(np.float64), v.astype(np.float64))
-    except (RuntimeError, ValueError):  # all points collinear: Qhull finds no triangle
-        return near
-    z = mtri.LinearTriInterpolator(tri, s[v, u].astype(np.float64))(
-        *np.meshgrid(np.arange(s.shape[1], dtype=np.float64), np.arange(s.shape[0], dtype=np.float64)))
-    out = np.where(np.ma.getmaskarray(z), near, np.ma.getdata(z))
-    return out.astype(np.float32)
+    return np.where(inside, values, near).astype(np.float32)
 
 
 FILLS = ("nearest", "linear")
-"""Classical fills usable as the network's prior (:func:`fill`)."""
+"""Classical fills usable as the network's prior (:func:`fill`, :func:`prior_maps`)."""
 
 
 def fill(sparse: np.ndarray, method: str = "linear") -> np.ndarray:
@@ -163,6 +173,22 @@ def fill(sparse: np.ndarray, method: str = "linear") -> np.ndarray:
     if method == "linear":
         return linear_fill(sparse)
     raise ValueError(f"method: expected one of {FILLS}, got {method!r}")
+
+
+def prior_maps(sparse: np.ndarray, method: str = "linear") -> np.ndarray:
+    """The network prior's inputs: ``(2, H, W)`` float32 = (the fill in metres, the interpolation mask).
+
+    The mask is 1 inside the convex hull of the measured pixels, where a classical fill *interpolates*
+    between measurements, and 0 outside it, where it can only extrapolate (the top of a LiDAR image,
+    beyond the last scan line): there a model with a prior predicts depth freely.
+    """
+    if method not in FILLS:
+        raise ValueError(f"method: expected one of {FILLS}, got {method!r}")
+    s = _check_sparse(sparse)
+    values, inside = _delaunay(s)
+    near = s.reshape(-1)[_nearest_index(s > 0)].reshape(s.shape)
+    dense = np.where(inside, values, near) if method == "linear" else near
+    return np.stack([dense, inside]).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- IP-Basic

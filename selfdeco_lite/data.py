@@ -108,13 +108,13 @@ class SequenceDataset(torch.utils.data.Dataset):
         augment: an :class:`AugmentConfig` or ``None`` (no augmentation: evaluation).
         with_gt: also return ``gt`` (evaluation only).
         seed: augmentation seed.
-        fill: also return ``fill``, the classical fill (:func:`selfdeco_lite.baselines.fill`, ``"linear"``
-            or ``"nearest"``) of the network's sparse input, for a model with a prior; ``None``: none.
+        prior: also return ``prior``, the (fill, mask) maps (:func:`selfdeco_lite.baselines.prior_maps`,
+            ``"linear"`` or ``"nearest"``) of the network's sparse input, for a model with a prior; ``None``: none.
 
     Each item is a dict: ``rgb`` (3,H,W) float [0,1] target, ``rgb_aug`` (3,H,W) network input,
     ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres (the network's input), ``sparse_all`` (1,H,W)
     every measured point (differs from ``sparse`` only with ``augment.holdout``; the losses use it),
-    ``K`` (3,3), ``T_s_t`` (S,4,4), ``pose_valid`` (S,) bool, ``index``, ``fill`` (1,H,W) when asked and
+    ``K`` (3,3), ``T_s_t`` (S,4,4), ``pose_valid`` (S,) bool, ``index``, ``prior`` (2,H,W) when asked and
     ``gt`` (1,H,W) when asked.
     """
 
@@ -122,7 +122,7 @@ class SequenceDataset(torch.utils.data.Dataset):
                  size: tuple[int, int] | None = None, crop: tuple[int, int] | None = None,
                  pose: str | PoseReader = "pnp", pnp_method: str = "xfeat",
                  augment: AugmentConfig | None = None, with_gt: bool = False, seed: int = 0,
-                 fill: str | None = None):
+                 prior: str | None = None):
         if isinstance(roots, (str, Path)):
             roots = io.find_sequences(roots)
             if not roots:
@@ -133,9 +133,9 @@ class SequenceDataset(torch.utils.data.Dataset):
         self.size, self.crop, self.augment, self.with_gt, self.seed = size, crop, augment, with_gt, seed
         from .baselines import FILLS
 
-        if fill is not None and fill not in FILLS:
-            raise ValueError(f"fill: expected None or one of {FILLS}, got {fill!r}")
-        self.fill = fill
+        if prior is not None and prior not in FILLS:
+            raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
+        self.prior = prior
         if augment is not None and augment.holdout:
             lo, hi = augment.holdout
             if not 0 <= lo <= hi < 1:
@@ -234,13 +234,13 @@ class SequenceDataset(torch.utils.data.Dataset):
             "pose_valid": torch.from_numpy(valid),
             "index": index,
         }
-        if self.fill is not None:
-            from .baselines import fill as classical_fill
+        if self.prior is not None:
+            from .baselines import prior_maps
 
             if not (sparse_in > 0).any():
                 raise ValueError(f"{seq.root}: frame {t} has no sparse point (after resizing/cropping); "
                                  "a model with a prior needs at least one")
-            item["fill"] = torch.from_numpy(classical_fill(sparse_in, self.fill))[None].float()
+            item["prior"] = torch.from_numpy(prior_maps(sparse_in, self.prior))
         if self.with_gt:
             item["gt"] = torch.from_numpy(self._image(frame.gt, geo, "gt"))[None].float()
         return item

@@ -130,7 +130,7 @@ def _prediction_figure(val_dir: Path, predictors: dict, index: int = 4):
 
 def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int = DEMO_TRAIN_STEPS) -> dict:
     """Run every stage end to end; returns the metrics written to ``out/metrics.json``."""
-    from .train import CPU_RECIPE, ModelPredictor, Trainer, load_config
+    from .train import ModelPredictor, Trainer, load_config
 
     out = Path(out)
     t_start = time.perf_counter()
@@ -163,8 +163,8 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
 
     _log(progress, f"[5/7] self-supervised training of SelfDeco 2es-1dp on the CPU ({train_steps} steps, PnP poses)")
     run = out / "run"
-    cfg = load_config(None, data=str(data / "train"), out=str(run), steps=train_steps, pose="pnp", seed=seed,
-                      checkpoint_every=10**9, progress=progress, **CPU_RECIPE)
+    cfg = load_config(None, recipe="cpu", data=str(data / "train"), out=str(run), steps=train_steps, pose="pnp",
+                      seed=seed, checkpoint_every=10**9, progress=progress)
     t0 = time.perf_counter()
     trainer = Trainer(cfg)
     trainer.fit()
@@ -173,6 +173,7 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     _log(progress, "[6/7] evaluation on the held-out sequences: the trained model and the classical baselines")
     predictors = {"SelfDeco (self-supervised)": ModelPredictor(run / "checkpoint.pt"),
                   "nearest fill": make_predictor(baseline="nn"),
+                  "linear fill (the prior)": make_predictor(baseline="linear"),
                   "IP-Basic": make_predictor(baseline="ipbasic", max_depth=synthetic.DEFAULT_MAX_DEPTH)}
     evals = []
     for name, pred in predictors.items():

@@ -25,6 +25,7 @@ from .geometry import check_shape
 from .warp import inverse_warp
 
 __all__ = [
+    "AUTOMASK_TOL",
     "SSIM_C1",
     "SSIM_C2",
     "box_mean3",
@@ -37,6 +38,13 @@ __all__ = [
     "smoothness",
     "total_loss",
 ]
+
+AUTOMASK_TOL = 2e-4
+"""The auto-mask's default tie tolerance, chosen by measurement: with gt depth and PnP poses, on 12 real
+indoor and 12 synthetic training targets, the fraction of pixels kept was 0.909 / 0.946 at 0, 0.908 /
+0.945 at 1e-5, 0.907 / 0.942 at 1e-4, 0.887 / 0.878 at 1e-3 (the earlier default: 2 and 7 points of
+pixels lost) and 0.852 / 0.771 at 3e-3. 2e-4 keeps twice the float32 round-off of an identity warp
+(~1e-4 at 320x240), so a static camera is still masked, and loses almost nothing else."""
 
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
@@ -192,7 +200,7 @@ def min_reprojection(
     valid: Tensor | Sequence[Tensor] | None = None,
     identity_valid: Tensor | Sequence[Tensor] | None = None,
     reduce: str = "min",
-    tie_tol: float = 1e-3,
+    tie_tol: float = AUTOMASK_TOL,
 ) -> Reprojection:
     """Per-pixel minimum reprojection over source frames, with Monodepth2's auto-mask.
 
@@ -204,7 +212,7 @@ def min_reprojection(
     ``min_warped < min_identity - tie_tol``. **Tie rule:** a tie (equal up to ``tie_tol``) counts as
     "not better", so the pixel is masked out -- e.g. two identical frames, a static camera (an identity
     pose reproduces the unwarped source up to float round-off, which reaches ~1e-4 at 320x240 in
-    float32; hence the default ``tie_tol = 1e-3``, small against the 0.01-0.2 error of a useful pixel),
+    float32; hence the default :data:`AUTOMASK_TOL` = 2e-4, measured to mask almost nothing else),
     or a uniform region that looks the same warped or not. This is deterministic (Monodepth2 adds
     ``randn * 1e-5`` to the identity errors instead, which keeps a random half of the ties).
 
@@ -361,7 +369,7 @@ def total_loss(
     automask: bool = True,
     min_reproj: bool = True,
     depth_reduction: str = "sum",
-    automask_tol: float = 1e-3,
+    automask_tol: float = AUTOMASK_TOL,
     min_inv_depth: float = 1e-6,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """The SelfDeco training objective, multi-scale as Monodepth2.

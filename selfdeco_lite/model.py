@@ -317,13 +317,14 @@ class Decoder(nn.Module):
         full_channels: channels of an optional full-resolution skip concatenated after the last
             up-sampling (Ma et al. 2019 concatenate their full-resolution ``conv1`` features there);
             0: none.
+        out_channels: outputs per head (1; 2 for a model with a prior).
 
     ``forward(skips, full=None)`` returns sigmoid maps at 1, 1/2, 1/4, 1/8 (finest first), each
-    (B, 1, h, w); ``full`` is the (B, full_channels, H, W) full-resolution skip.
+    (B, out_channels, h, w); ``full`` is the (B, full_channels, H, W) full-resolution skip.
     """
 
     def __init__(self, skip_channels: tuple[int, ...], channels: tuple[int, ...] = (256, 128, 64, 32, 16),
-                 full_channels: int = 0) -> None:
+                 full_channels: int = 0, out_channels: int = 1) -> None:
         super().__init__()
         if len(skip_channels) != 5 or len(channels) != 5:
             raise ValueError(f"skip_channels, channels: expected 5 each, got {skip_channels}, {channels}")
@@ -335,7 +336,7 @@ class Decoder(nn.Module):
         self.full_channels = int(full_channels)
         head_in = [channels[1] + skip_channels[2], channels[2] + skip_channels[1], channels[3] + skip_channels[0],
                    channels[4] + self.full_channels]  # at 1/8, 1/4, 1/2, 1
-        self.heads = nn.ModuleList(nn.Conv2d(c, 1, 3, 1, 1) for c in head_in)
+        self.heads = nn.ModuleList(nn.Conv2d(c, out_channels, 3, 1, 1) for c in head_in)
 
     def logits(self, skips: list[Tensor], full: Tensor | None = None) -> list[Tensor]:
         """The heads' pre-sigmoid outputs at 1, 1/2, 1/4, 1/8 (finest first)."""
@@ -376,31 +377,35 @@ class SelfDeco(nn.Module):
             and a 3x3 convolution of the input image (``full_res_channels = 2 * 16 * width``, half each;
             ``1e-1d``: only the image part), concatenated before the finest head.
         prior: beyond the paper -- ``None`` (the paper: the sigmoid *is* the inverse depth) or a classical
-            fill of the sparse input (``"linear"``, ``"nearest"``, :func:`selfdeco_lite.baselines.fill`)
-            that the network *corrects*: its log-depth is a fifth input channel of the RGB encoder (4th of
-            RGB) and of the full-resolution skip, and each head's sigmoid ``sigma`` gives a bounded
-            multiplicative residual (below). The untrained network outputs exactly the fill.
+            fill of the sparse input (``"linear"``, ``"nearest"``, :func:`selfdeco_lite.baselines.prior_maps`)
+            that the network *corrects* where the fill interpolates, i.e. inside the convex hull of the
+            measurements (mask ``w = 1``), while outside it (``w = 0``, where a fill can only
+            extrapolate) the network predicts depth freely as in the paper. The log-fill and ``w`` are
+            extra input channels of the RGB encoder and of the full-resolution skip; every head has two
+            outputs, ``sigma_r`` (a bounded multiplicative residual, zero-initialised) and ``sigma_f``
+            (the paper's sigmoid inverse depth, started at ``init_depth``).
         prior_bound: ``b``, the largest log-factor the residual can apply (``exp(1) = 2.7x``).
 
-    With a prior, at scale ``s`` (fill ``P_s`` = the fill area-averaged to that scale):
+    With a prior, at scale ``s`` (fill ``P_s`` and mask ``w_s`` area-averaged to that scale):
 
-    .. math:: D_s = P_s \\, \\exp\\big(b\\,(2\\sigma_s - 1)\\big), \\qquad
-              d_s = \\mathrm{clamp}(1 / D_s, 1/D_{max}, 1/D_{min})
+    .. math:: D_s = w_s\\, P_s \\exp\\big(b\\,(2\\sigma_{r,s} - 1)\\big) + (1 - w_s)\\, \\frac{1}{d(\\sigma_{f,s})},
+              \\qquad d_s = \\mathrm{clamp}(1 / D_s, 1/D_{max}, 1/D_{min})
 
-    so ``sigma = 0.5`` (the zero-initialised heads) reproduces the fill and the inverse depth is still
-    produced through a sigmoid.
+    with ``d(sigma)`` of :func:`sigmoid_to_inv_depth`; so the untrained network reproduces the fill
+    inside the hull, and the inverse depth is still produced through sigmoids.
 
-    ``forward(rgb (B, 3, H, W) in [0, 1], sparse (B, 1, H, W) metres, 0 = none, fill=None)`` returns
+    ``forward(rgb (B, 3, H, W) in [0, 1], sparse (B, 1, H, W) metres, 0 = none, prior=None)`` returns
     ``{"inv_depth": [4 maps (B, 1, ceil(H/s), ceil(W/s)), s = 1, 2, 4, 8], "depth": (B, 1, H, W)}``,
     inverse depth in ``[1/max_depth, 1/min_depth]`` and ``depth = 1 / inv_depth[0]`` in metres; with a
-    prior also ``"fill"`` (B, 1, H, W). ``fill`` may be passed in (e.g. computed by the data loader);
-    otherwise it is computed from ``sparse`` on the CPU.
+    prior also ``"fill"`` (B, 1, H, W) and ``"fill_mask"`` (B, 1, H, W). ``prior`` (B, 2, H, W) =
+    (fill, mask) may be passed in (the data loader computes it); otherwise it is computed from
+    ``sparse`` on the CPU.
     """
 
     def __init__(self, variant: str = "2es-1dp", encoder: str = "resnet34", min_depth: float = 0.1,
                  max_depth: float = 10.0, width: float = 1.0, guide_channels: int = 16,
                  pac_kernel_size: int = 3, init_depth: float | None = None, full_res: bool = True,
-                 prior: str | None = None, prior_bound: float = 1.0) -> None:
+                 prior: str | None = None, prior_bound: float = 1.0, outside_bound: float | None = None) -> None:
         super().__init__()
         from .baselines import FILLS
 
@@ -410,13 +415,12 @@ class SelfDeco(nn.Module):
             raise ValueError(f"min_depth, max_depth: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
         if prior is not None and prior not in FILLS:
             raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
-        if prior is not None and init_depth is not None:
-            raise ValueError("init_depth: a model with a prior starts at the fill; init_depth must be None")
         if not prior_bound > 0:
             raise ValueError(f"prior_bound: expected a positive log-factor, got {prior_bound}")
         self.variant, self.min_depth, self.max_depth, self.width = variant, float(min_depth), float(max_depth), width
         self.prior, self.prior_bound, self.full_res = prior, float(prior_bound), bool(full_res)
-        extra = 1 if prior is not None else 0
+        self.outside_bound = None if outside_bound is None else float(outside_bound)
+        extra = 2 if prior is not None else 0  # log-fill and its mask
         self.rgb_encoder = ResNetEncoder(encoder, (4 if variant == "1e-1d" else 3) + extra, width)
         rgb_ch = self.rgb_encoder.channels
         self.depth_encoder, self.fusion = None, None
@@ -434,13 +438,15 @@ class SelfDeco(nn.Module):
             self.rgb_full = nn.Sequential(nn.Conv2d(self.rgb_encoder.in_channels, d_ch[0], 3, 1, 1, bias=False),
                                           nn.BatchNorm2d(d_ch[0]), nn.ReLU(inplace=True))
             full_ch = d_ch[0] + (d_ch[0] if self.depth_encoder is not None else 0) + extra
-        self.decoder = Decoder(skip_ch, tuple(_scaled(c, width) for c in (256, 128, 64, 32, 16)), full_ch)
+        self.decoder = Decoder(skip_ch, tuple(_scaled(c, width) for c in (256, 128, 64, 32, 16)), full_ch,
+                               out_channels=2 if prior is not None else 1)
+        if prior is not None:  # the residual starts at exactly 0: sigma_r = 0.5 everywhere
+            for head in self.decoder.heads:
+                k = 1 if outside_bound is None else 2
+                nn.init.zeros_(head.weight[:k])
+                nn.init.zeros_(head.bias[:k])
         if init_depth is not None:
             self.init_output_depth(init_depth)
-        if prior is not None:  # start exactly at the fill: sigma = 0.5 everywhere
-            for head in self.decoder.heads:
-                nn.init.zeros_(head.weight)
-                nn.init.zeros_(head.bias)
         self.register_buffer("rgb_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -448,21 +454,20 @@ class SelfDeco(nn.Module):
     def init_output_depth(self, depth: float) -> None:
         """Set the decoder heads' biases so that the untrained network predicts about ``depth`` metres.
 
-        By default the sigmoid starts near 0.5, i.e. an inverse depth half-way between ``1/max_depth``
+        With a prior this is the free output used outside the fill's convex hull. By default the sigmoid
+        starts near 0.5, i.e. an inverse depth half-way between ``1/max_depth``
         and ``1/min_depth`` -- about 0.2 m for the default range, far nearer than any indoor scene.
         ``sigma = (1/depth - 1/max) / (1/min - 1/max)`` and the bias is its logit (beyond the paper; it
         makes short CPU runs count).
         """
-        if self.prior is not None:
-            raise ValueError("init_output_depth: a model with a prior starts at the fill")
         if not self.min_depth < depth < self.max_depth:
             raise ValueError(f"init_depth: expected a depth inside ({self.min_depth}, {self.max_depth}) m, got {depth}")
         lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
         s = (1.0 / depth - lo) / (hi - lo)
-        for head in self.decoder.heads:
-            head.bias.fill_(float(np.log(s / (1 - s))))
+        for head in self.decoder.heads:  # with a prior: the free output (channel 1) only
+            head.bias[-1:].fill_(float(np.log(s / (1 - s))))
 
-    def _check_inputs(self, rgb: Tensor, sparse: Tensor, fill: Tensor | None) -> None:
+    def _check_inputs(self, rgb: Tensor, sparse: Tensor, prior: Tensor | None) -> None:
         if not isinstance(rgb, Tensor) or rgb.dim() != 4 or rgb.shape[1] != 3:
             raise ValueError(f"rgb: expected shape (B, 3, H, W), got {getattr(rgb, 'shape', type(rgb).__name__)}")
         if not isinstance(sparse, Tensor) or sparse.dim() != 4 or sparse.shape[1] != 1:
@@ -471,30 +476,32 @@ class SelfDeco(nn.Module):
         if sparse.shape[0] != rgb.shape[0] or sparse.shape[2:] != rgb.shape[2:]:
             raise ValueError(f"sparse: expected shape ({rgb.shape[0]}, 1, {rgb.shape[2]}, {rgb.shape[3]}) to match "
                              f"rgb, got {tuple(sparse.shape)}")
-        if fill is not None:
+        if prior is not None:
             if self.prior is None:
-                raise ValueError("fill: this model has no prior (prior=None); pass no fill")
-            if not isinstance(fill, Tensor) or fill.shape != sparse.shape:
-                raise ValueError(f"fill: expected shape {tuple(sparse.shape)} like sparse, got "
-                                 f"{getattr(fill, 'shape', type(fill).__name__)}")
+                raise ValueError("prior: this model has no prior (prior=None); pass none")
+            want = (sparse.shape[0], 2, *sparse.shape[2:])
+            if not isinstance(prior, Tensor) or tuple(prior.shape) != want:
+                raise ValueError(f"prior: expected (fill, mask) of shape {want}, got "
+                                 f"{getattr(prior, 'shape', type(prior).__name__)}")
 
-    def compute_fill(self, sparse: Tensor) -> Tensor:
-        """The prior's classical fill of ``sparse`` (B, 1, H, W) metres, per image on the CPU -> (B, 1, H, W)."""
-        from .baselines import fill as classical_fill
+    def compute_prior(self, sparse: Tensor) -> Tensor:
+        """(fill, mask) of ``sparse`` (B, 1, H, W) metres -> (B, 2, H, W), per image on the CPU
+        (:func:`selfdeco_lite.baselines.prior_maps`)."""
+        from .baselines import prior_maps
 
         if self.prior is None:
-            raise ValueError("compute_fill: this model has no prior")
+            raise ValueError("compute_prior: this model has no prior")
         maps = []
         for s in sparse[:, 0].detach().cpu().numpy():
             if not (s > 0).any():
                 raise ValueError("sparse: an image without any measurement; a prior model needs at least one point")
-            maps.append(torch.from_numpy(classical_fill(s, self.prior)))
-        return torch.stack(maps)[:, None].to(device=sparse.device, dtype=sparse.dtype)
+            maps.append(torch.from_numpy(prior_maps(s, self.prior)))
+        return torch.stack(maps).to(device=sparse.device, dtype=sparse.dtype)
 
-    def forward(self, rgb: Tensor, sparse: Tensor, fill: Tensor | None = None) -> dict[str, Tensor | list[Tensor]]:
-        self._check_inputs(rgb, sparse, fill)
-        if self.prior is not None and fill is None:
-            fill = self.compute_fill(sparse)
+    def forward(self, rgb: Tensor, sparse: Tensor, prior: Tensor | None = None) -> dict[str, Tensor | list[Tensor]]:
+        self._check_inputs(rgb, sparse, prior)
+        if self.prior is not None and prior is None:
+            prior = self.compute_prior(sparse)
         h, w = rgb.shape[2:]
         ph, pw = -h % PAD_MULTIPLE, -w % PAD_MULTIPLE
         if ph or pw:  # bottom/right padding; replicate the image, no measurements in the padding
@@ -504,11 +511,12 @@ class SelfDeco(nn.Module):
         mask = (sparse > 0).to(sparse.dtype)
         x_d = sparse / self.max_depth
         x_in = torch.cat([x_rgb, x_d], dim=1) if self.depth_encoder is None else x_rgb
-        log_fill = None
-        if fill is not None:
-            fill_p = F.pad(fill, (0, pw, 0, ph), mode="replicate") if (ph or pw) else fill
-            log_fill = torch.log(fill_p.clamp(self.min_depth, self.max_depth))
-            x_in = torch.cat([x_in, log_fill], dim=1)
+        x_prior = None
+        if prior is not None:
+            prior_p = F.pad(prior, (0, pw, 0, ph), mode="replicate") if (ph or pw) else prior
+            fill_p, w_p = prior_p[:, :1].clamp(self.min_depth, self.max_depth), prior_p[:, 1:]
+            x_prior = torch.cat([torch.log(fill_p), w_p], dim=1)
+            x_in = torch.cat([x_in, x_prior], dim=1)
         f_rgb = self.rgb_encoder(x_in)
         full = None
         if self.depth_encoder is None:
@@ -522,22 +530,28 @@ class SelfDeco(nn.Module):
             skips = [torch.cat([r, d], dim=1) for r, d in zip(f_rgb, f_d)]
             if self.rgb_full is not None:
                 full = torch.cat([self.rgb_full(x_in), stem], dim=1)
-        if full is not None and log_fill is not None:
-            full = torch.cat([full, log_fill], dim=1)
+        if full is not None and x_prior is not None:
+            full = torch.cat([full, x_prior], dim=1)
         inv = []
         lo, hi = 1.0 / self.max_depth, 1.0 / self.min_depth
         for i, z in enumerate(self.decoder.logits(skips, full)):
             s = 2 ** i
             sig = torch.sigmoid(z)
-            if log_fill is None:
+            if x_prior is None:
                 d = sigmoid_to_inv_depth(sig, self.min_depth, self.max_depth)
             else:
-                log_p = log_fill if s == 1 else torch.log(F.avg_pool2d(log_fill.exp(), s))
-                d = torch.exp(-(log_p + self.prior_bound * (2 * sig - 1))).clamp(lo, hi)
+                fill_s = fill_p if s == 1 else F.avg_pool2d(fill_p, s)
+                w_s = w_p if s == 1 else F.avg_pool2d(w_p, s)
+                corrected = fill_s * torch.exp(self.prior_bound * (2 * sig[:, :1] - 1))
+                if self.outside_bound is None:
+                    free = 1.0 / sigmoid_to_inv_depth(sig[:, 1:], self.min_depth, self.max_depth)
+                else:
+                    free = fill_s * torch.exp(self.outside_bound * (2 * sig[:, 1:] - 1))
+                d = (1.0 / (w_s * corrected + (1 - w_s) * free)).clamp(lo, hi)
             inv.append(d[:, :, :math.ceil(h / s), :math.ceil(w / s)])
         out = {"inv_depth": inv, "depth": 1.0 / inv[0]}
-        if fill is not None:
-            out["fill"] = fill
+        if prior is not None:
+            out["fill"], out["fill_mask"] = prior[:, :1], prior[:, 1:]
         return out
 
     def extra_repr(self) -> str:

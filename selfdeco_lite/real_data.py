@@ -350,7 +350,7 @@ def _natural_key(p: Path):
 
 
 def convert_nyuv2_h5(src: str | os.PathLike, out: str | os.PathLike, split: str = "train", samples: int = 500,
-                     seed: int = 0, size: str = "native", scenes: Sequence[str] | None = None,
+                     seed: int = 0, size: str = "crop", scenes: Sequence[str] | None = None,
                      max_frames: int | None = None, show_progress: bool | None = None) -> list[Path]:
     """Convert the sparse-to-dense archive's scenes into sequence folders for self-supervised training.
 
@@ -361,7 +361,9 @@ def convert_nyuv2_h5(src: str | os.PathLike, out: str | os.PathLike, split: str 
     holds a subsample of the raw videos, so neighbours are further apart than consecutive video
     frames; check the motion before relying on them as t-1, t+1); there are no poses.
     ``val/official`` holds the 654 test images, which are not a sequence. Scenes already converted with
-    the same settings are skipped.
+    the same settings are skipped. ``size="crop"`` (default) is the evaluation protocol's 228x304 crop,
+    so training and evaluation see the same density of points (500 points are 4.4x denser there than
+    at 480x640, and unnormalised sparse convolutions respond to density); ``"native"`` keeps 480x640.
 
     Returns:
         The sequence folders, sorted.

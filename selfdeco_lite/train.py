@@ -82,11 +82,13 @@ class TrainConfig:
     min_depth: float = _f(0.1, "network output range, metres")
     max_depth: float = _f(10.0, "network output range, metres (about 10 indoors, 90 for KITTI)")
     init_depth: float | None = _f(None, "start the sigmoid output at this depth, metres (beyond the paper; none: "
-                                  "the sigmoid midpoint); must be none with a prior")
+                                  "the sigmoid midpoint); with a prior: its free output, outside the fill's hull")
     full_res: bool = _f(True, "the decoder's full-resolution skip (Ma et al. 2019)")
     prior: str | None = _f(None, "beyond the paper: correct a classical fill of the sparse input (linear, nearest) "
                            "instead of predicting depth from scratch; none: the paper's network", choices=("linear", "nearest"))
     prior_bound: float = _f(1.0, "with a prior: the largest log-factor of the correction (exp(b) times the fill)")
+    outside_bound: float | None = _f(None, "with a prior, outside the hull of the points: none = predict depth freely "
+                                     "(from init_depth), a number = also a correction of the fill, up to exp(this)")
     imagenet_weights: str | None = _f(None, "torchvision-format ResNet state dict to initialise the RGB encoder")
     size: tuple[int, int] | None = _f(None, "training size WxH (none: the stored size)", kind="size")
     crop: tuple[int, int] | None = _f(None, "crop WxH after resizing: random when augmenting, centred otherwise "
@@ -109,7 +111,8 @@ class TrainConfig:
     lambda_s: float = _f(0.1, "smoothness weight")
     alpha: float = _f(0.85, "SSIM weight of the photometric error")
     lambda_p: float = _f(1.0, "photometric weight (0: the ablation without the photometric term)")
-    automask_tol: float = _f(1e-3, "auto-mask tolerance: a warped error must beat the identity error by this much")
+    automask_tol: float = _f(2e-4, "auto-mask tolerance: a warped error must beat the identity error by this much "
+                             "(measured: losses.AUTOMASK_TOL)")
     depth_reduction: str = _f("sum", "sparse-depth term: sum over measured pixels (paper) or their mean",
                               choices=("sum", "mean"))
     seed: int = _f(0, "seed of the initialisation, data order and augmentation")
@@ -136,8 +139,6 @@ class TrainConfig:
             raise ValueError("batch_size, steps and epochs must be positive")
         if self.prior is not None and self.prior not in FILLS:
             raise ValueError(f"prior: expected none or one of {FILLS}, got {self.prior!r}")
-        if self.prior is not None and self.init_depth is not None:
-            raise ValueError("init_depth: a model with a prior starts at its fill; set init_depth to none")
         if self.holdout is not None and not 0 <= self.holdout[0] <= self.holdout[1] < 1:
             raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
         if self.time_limit is not None and not self.time_limit > 0:
@@ -147,14 +148,15 @@ class TrainConfig:
 
 
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
-                        lr_halve_every=400, init_depth=None, prior="linear", holdout=(0.1, 0.4), lambda_d=1e-2,
+                        lr_halve_every=400, prior="linear", outside_bound=3.0, holdout=None, lambda_d=1e-3,
                         offsets=(-1, 1), log_every=10)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
-``benchmarks/real_bench.py`` and ``benchmarks/train_bench.py``: a quarter-width ResNet18 at the stored
-image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the network
-learns to correct (``prior``), with a random 10-40 % of the sparse points held out of the input so the
-depth term teaches interpolation (``holdout``, ``lambda_d``). The paper's recipe (the :class:`TrainConfig`
-defaults) stays the one for GPUs."""
+``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
+stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
+network learns to correct -- by at most a factor e inside the convex hull of the sparse points, where
+the fill interpolates, and by up to e^3 outside it, where the fill only extrapolates the nearest point
+(``prior``, ``prior_bound``, ``outside_bound``). The untrained network is the fill. The paper's recipe
+(the :class:`TrainConfig` defaults) stays the one for GPUs."""
 
 RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
 """Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""
@@ -251,7 +253,7 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
 
     model = SelfDeco(variant=cfg.variant, encoder=cfg.encoder, min_depth=cfg.min_depth, max_depth=cfg.max_depth,
                      width=cfg.width, init_depth=cfg.init_depth, full_res=cfg.full_res, prior=cfg.prior,
-                     prior_bound=cfg.prior_bound)
+                     prior_bound=cfg.prior_bound, outside_bound=cfg.outside_bound)
     if cfg.imagenet_weights:
         load_imagenet_weights(model, cfg.imagenet_weights)
     return model
@@ -321,12 +323,12 @@ class Trainer:
         augment = AugmentConfig(holdout=cfg.holdout) if cfg.augment else None
         self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                                        pnp_method=cfg.pnp_method, augment=augment,
-                                       with_gt=cfg.mode == "supervised", seed=cfg.seed, fill=cfg.prior)
+                                       with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior)
         self.val_dataset = None
         if cfg.val_data:
             self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size,
                                                pose="gt" if pose == "gt" else _no_pose, augment=None, with_gt=True,
-                                               seed=cfg.seed, fill=cfg.prior)
+                                               seed=cfg.seed, prior=cfg.prior)
         self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
         if len(self.sampler) < cfg.batch_size:
             raise ValueError(f"batch_size: {cfg.batch_size} is more than the {len(self.sampler)} training samples "
@@ -343,6 +345,7 @@ class Trainer:
         halve = cfg.lr_halve_every * (self.steps_per_epoch if cfg.lr_schedule_unit == "epoch" else 1)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: 0.5 ** (step // max(1, halve)))
         self.step = self.epoch = self.batch_in_epoch = 0
+        self.density: float | None = None  # of the training inputs, stored in checkpoints (see ModelPredictor)
         self.history: list[dict] = []
         if resume:
             self._resume()
@@ -356,8 +359,15 @@ class Trainer:
     def checkpoint_path(self) -> Path:
         return self.out / "checkpoint.pt"
 
+    def sparse_density(self, n: int = 16) -> float:
+        """Mean fraction of pixels with a sparse measurement over (up to) ``n`` training samples."""
+        idx = np.linspace(0, len(self.dataset) - 1, min(n, len(self.dataset))).round().astype(int)
+        return float(np.mean([float((self.dataset[int(i)]["sparse_all"] > 0).float().mean()) for i in idx]))
+
     def state(self) -> dict:
-        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+        if self.density is None:
+            self.density = self.sparse_density()
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "density": self.density,
                 "scheduler": self.scheduler.state_dict(), "step": self.step, "epoch": self.epoch,
                 "batch_in_epoch": self.batch_in_epoch, "rng": _rng_state(),
                 "config": json.dumps(dataclasses.asdict(self.cfg)), "format": "selfdeco_lite/1"}
@@ -374,6 +384,7 @@ class Trainer:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.step, self.epoch, self.batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
+        self.density = ckpt.get("density")
         _set_rng_state(ckpt["rng"])
 
     # ------------------------------------------------------------------ one step
@@ -381,7 +392,7 @@ class Trainer:
         """Forward + the mode's loss for one batch (already on the device)."""
         from .losses import total_loss
 
-        out = self.net(batch["rgb_aug"], batch["sparse"], batch.get("fill"))
+        out = self.net(batch["rgb_aug"], batch["sparse"], batch.get("prior"))
         cfg = self.cfg
         if cfg.mode == "supervised":
             gt = batch["gt"]
@@ -428,8 +439,8 @@ class Trainer:
         per_image = []
         for i in range(len(self.val_dataset)):
             item = self.val_dataset[i]
-            fill = item["fill"][None].to(self.device) if "fill" in item else None
-            pred = self.model(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device), fill)["depth"]
+            prior = item["prior"][None].to(self.device) if "prior" in item else None
+            pred = self.model(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device), prior)["depth"]
             per_image.append(depth_metrics(pred[0, 0].cpu(), item["gt"][0], min_depth=self.cfg.min_depth,
                                            max_depth=self.cfg.max_depth))
         return aggregate_metrics(per_image)
@@ -559,15 +570,38 @@ class ModelPredictor:
     """A trained model as an evaluation predictor: ``(rgb (H,W,3) uint8, sparse (H,W) m, K) -> depth (H,W)``.
 
     The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
+    The first input whose sparse density (measured pixels per pixel) differs from the training data's by
+    more than a factor of 2 raises a ``UserWarning``: unnormalised sparse convolutions respond to density,
+    so e.g. training at 640x480 and evaluating 500 points on the 304x228 NYUv2 crop (4.4x denser) is a
+    different input distribution.
     """
+
+    DENSITY_TOLERANCE = 2.0
 
     def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
         self.checkpoint = str(checkpoint)
         self.device = torch.device(device)
         self.model = load_model(checkpoint, self.device)
+        self.train_density = load_checkpoint(checkpoint).get("density")
+        self._warned = False
+
+    def _check_density(self, sparse: np.ndarray) -> None:
+        if self._warned or not self.train_density:
+            return
+        density = float((np.asarray(sparse) > 0).mean())
+        ratio = density / self.train_density
+        if not 1 / self.DENSITY_TOLERANCE <= ratio <= self.DENSITY_TOLERANCE:
+            import warnings
+
+            self._warned = True
+            warnings.warn(f"{self.checkpoint}: the sparse input has {density:.2%} measured pixels, {ratio:.1f}x the "
+                          f"training data's {self.train_density:.2%}; the model was trained on a different density "
+                          "(another image size or sampling?) and may be off. Evaluate at the training geometry.",
+                          UserWarning, stacklevel=3)
 
     @torch.no_grad()
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
+        self._check_density(sparse)
         x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float()[None].to(self.device) / 255.0
         s = torch.from_numpy(np.ascontiguousarray(sparse, dtype=np.float32))[None, None].to(self.device)
         return self.model(x, s)["depth"][0, 0].cpu().numpy()

@@ -120,9 +120,9 @@ def test_automask_strict_rule_ties_are_masked_out():
     r = min_reprojection(warped, identity)
     assert r.mask.flatten().tolist() == [True, False, False, False]
     # Within tie_tol counts as a tie (float round-off of an identity warp must not win).
-    near = min_reprojection(_maps([0.1995, 0.15]), _maps([0.2, 0.2]))
+    near = min_reprojection(_maps([0.19985, 0.15]), _maps([0.2, 0.2]))
     assert near.mask.flatten().tolist() == [False, True]
-    assert min_reprojection(_maps([0.1995, 0.15]), _maps([0.2, 0.2]), tie_tol=0.0).mask.flatten().tolist() == [True, True]
+    assert min_reprojection(_maps([0.19985, 0.15]), _maps([0.2, 0.2]), tie_tol=0.0).mask.flatten().tolist() == [True, True]
     with pytest.raises(ValueError, match="tie_tol"):
         min_reprojection(warped, identity, tie_tol=-1.0)
 
@@ -149,7 +149,7 @@ def test_min_reprojection_input_layouts_agree():
     for r in (b, c):
         torch.testing.assert_close(r.loss, a.loss)
         assert torch.equal(r.mask, a.mask) and torch.equal(r.source, a.source)
-    expected = torch.cat(errs, 1).min(1, keepdim=True).values < torch.cat(ident, 1).min(1, keepdim=True).values - 1e-3
+    expected = torch.cat(errs, 1).min(1, keepdim=True).values < torch.cat(ident, 1).min(1, keepdim=True).values - 2e-4
     assert torch.equal(a.mask, expected)
 
 

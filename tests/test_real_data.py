@@ -247,7 +247,10 @@ def test_convert_nyuv2_h5(tmp_path):
         for i, (rgb, depth) in zip((2, 10, 1), fr):  # file names sort naturally as 1, 2, 10
             _write_h5(src / "train" / name / f"{i}.h5", rgb, depth)
     out = tmp_path / "seq"
-    paths = rd.convert_nyuv2_h5(src, out, samples=200, seed=3, show_progress=False)
+    import inspect
+
+    assert inspect.signature(rd.convert_nyuv2_h5).parameters["size"].default == "crop"  # the evaluation geometry
+    paths = rd.convert_nyuv2_h5(src, out, samples=200, seed=3, size="native", show_progress=False)
     assert [p.name for p in paths] == ["kitchen_0001a", "office_0002"]
     seq = io.read_sequence(paths[0])
     assert len(seq) == 3 and seq.image_size == (H, W) and seq.poses is None
@@ -261,7 +264,7 @@ def test_convert_nyuv2_h5(tmp_path):
     meta = json.loads((paths[0] / "source.json").read_text())
     assert meta["files"] == ["1.h5", "2.h5", "10.h5"] and meta["settings"]["samples"] == 200
     stamp = (paths[0] / "rgb" / "000000.png").stat().st_mtime_ns
-    assert rd.convert_nyuv2_h5(src, out, samples=200, seed=3, show_progress=False) == paths  # resumable
+    assert rd.convert_nyuv2_h5(src, out, samples=200, seed=3, size="native", show_progress=False) == paths  # resumable
     assert (paths[0] / "rgb" / "000000.png").stat().st_mtime_ns == stamp
     assert rd.read_nyuv2_h5(src / "train" / "office_0002" / "2.h5")["rgb"].shape == (H, W, 3)
     with pytest.raises(FileNotFoundError, match="val"):

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from selfdeco_lite import cli, synthetic, train
-from selfdeco_lite.baselines import linear_fill, make_baseline, nearest_fill
+from selfdeco_lite.baselines import linear_fill, make_baseline, nearest_fill, prior_maps
 from selfdeco_lite.data import AugmentConfig, SequenceDataset
 from selfdeco_lite.geometry import crop_intrinsics, resize_intrinsics
 from selfdeco_lite.losses import erode_valid, photometric, total_loss
@@ -78,15 +78,52 @@ def _inputs(b=2, h=40, w=56, seed=0):
 
 
 @pytest.mark.parametrize("variant", ["1e-1d", "2es-1dp"])
-def test_untrained_prior_model_outputs_exactly_the_fill(variant):
+def test_untrained_prior_model_outputs_the_fill_inside_the_hull_and_init_depth_outside(variant):
     torch.manual_seed(0)
-    model = SelfDeco(variant, "resnet18", width=0.25, prior="linear").eval()
+    model = SelfDeco(variant, "resnet18", width=0.25, prior="linear", init_depth=3.0).eval()
     rgb, sparse = _inputs()
-    out = model(rgb, sparse)
-    expected = torch.stack([torch.from_numpy(linear_fill(s[0].numpy())) for s in sparse])[:, None]
-    torch.testing.assert_close(out["fill"], expected)
-    torch.testing.assert_close(out["depth"], expected, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(model(rgb, sparse, expected)["depth"], out["depth"])  # a given fill == computed
+    with torch.no_grad():
+        out = model(rgb, sparse)
+    expected = torch.stack([torch.from_numpy(prior_maps(s[0].numpy(), "linear")) for s in sparse])
+    torch.testing.assert_close(out["fill"], expected[:, :1])
+    torch.testing.assert_close(out["fill_mask"], expected[:, 1:])
+    inside = expected[:, 1:] > 0.5
+    assert 0.3 < float(inside.float().mean()) < 0.95  # the points leave the image border outside the hull
+    torch.testing.assert_close(out["depth"][inside], expected[:, :1][inside], rtol=1e-5, atol=1e-5)
+    free = out["depth"][~inside]
+    assert 1.5 < float(free.median()) < 6.0  # the free output starts near init_depth = 3 m
+    with torch.no_grad():
+        torch.testing.assert_close(model(rgb, sparse, expected)["depth"], out["depth"])  # a given prior == computed
+
+
+def test_with_an_outside_bound_the_untrained_model_is_the_fill_everywhere():
+    torch.manual_seed(0)
+    model = SelfDeco("2es-1dp", "resnet18", width=0.25, prior="linear", outside_bound=3.0).eval()
+    rgb, sparse = _inputs()
+    with torch.no_grad():
+        out = model(rgb, sparse)
+    assert float(out["fill_mask"].mean()) < 0.95
+    torch.testing.assert_close(out["depth"], out["fill"], rtol=1e-5, atol=1e-5)
+    for head in model.decoder.heads:  # saturate: inside exp(1) x the fill, outside exp(3) x
+        torch.nn.init.constant_(head.bias, 50.0)
+    with torch.no_grad():
+        out = model(rgb, sparse)
+    factor = torch.where(out["fill_mask"] > 0.5, math.exp(1.0), math.exp(3.0))
+    torch.testing.assert_close(out["depth"], (out["fill"] * factor).clamp(max=10.0), rtol=1e-5, atol=1e-5)
+
+
+def test_prior_maps_mark_the_convex_hull():
+    s = np.zeros((20, 30), np.float32)
+    s[5, 5], s[5, 25], s[15, 5], s[15, 25] = 1.0, 2.0, 3.0, 4.0
+    fill, mask = prior_maps(s, "linear")
+    assert mask[5:16, 5:26].all() and mask.sum() == 11 * 21  # the hull is the rectangle
+    np.testing.assert_array_equal(fill, linear_fill(s))
+    np.testing.assert_array_equal(prior_maps(s, "nearest")[0], nearest_fill(s))
+    line = np.zeros((10, 10), np.float32)
+    line[3, 1], line[3, 5] = 1.0, 2.0
+    assert prior_maps(line)[1].sum() == 0  # no triangle, no interpolation
+    with pytest.raises(ValueError, match="method"):
+        prior_maps(s, "cubic")
 
 
 def test_prior_correction_is_bounded_and_trainable():
@@ -96,22 +133,22 @@ def test_prior_correction_is_bounded_and_trainable():
         torch.nn.init.constant_(head.bias, 50.0)
     rgb, sparse = _inputs()
     out = model(rgb, sparse)
-    torch.testing.assert_close(out["depth"], out["fill"] * math.exp(0.5), rtol=1e-5, atol=1e-5)
+    inside = out["fill_mask"] > 0.5
+    torch.testing.assert_close(out["depth"][inside], (out["fill"] * math.exp(0.5))[inside], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["depth"][~inside], torch.full_like(out["depth"][~inside], 0.1))  # sigma_f = 1
     model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")
     model(rgb, sparse)["depth"].mean().backward()
-    assert model.decoder.heads[-1].weight.grad.abs().sum() > 0  # zero-initialised (the finest head), but it learns
+    assert model.decoder.heads[-1].weight.grad[0].abs().sum() > 0  # zero-initialised residual, but it learns
 
 
 def test_prior_argument_errors():
     with pytest.raises(ValueError, match="prior"):
         SelfDeco("2es-1d", prior="bilinear")
-    with pytest.raises(ValueError, match="init_depth"):
-        SelfDeco("2es-1d", prior="linear", init_depth=3.0)
     rgb, sparse = _inputs(b=1)
     with pytest.raises(ValueError, match="no prior"):
-        SelfDeco("2es-1d", "resnet18", width=0.25)(rgb, sparse, sparse)
-    with pytest.raises(ValueError, match="fill: expected shape"):
-        SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")(rgb, sparse, sparse[..., :-1])
+        SelfDeco("2es-1d", "resnet18", width=0.25)(rgb, sparse, torch.cat([sparse, sparse], 1))
+    with pytest.raises(ValueError, match="prior: expected"):
+        SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")(rgb, sparse, sparse)
     with pytest.raises(ValueError, match="without any measurement"):
         SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")(rgb, torch.zeros_like(sparse))
 
@@ -178,7 +215,7 @@ def test_lambda_p_zero_switches_the_photometric_term_off(data_root):
                             batch_size=2, lambda_p=0.0, progress=False)
     tr = train.Trainer.__new__(train.Trainer)  # only the loss, no run folder
     tr.cfg = cfg
-    ds = SequenceDataset(data_root, pose="gt", fill="linear")
+    ds = SequenceDataset(data_root, pose="gt", prior="linear")
     batch = {k: v for k, v in train.collate([ds[0], ds[1]]).items()}
     model = train.build_model(cfg)
     tr.net = model
@@ -191,16 +228,16 @@ def test_lambda_p_zero_switches_the_photometric_term_off(data_root):
 
 def test_holdout_hides_a_fraction_of_points_from_the_input_only(data_root):
     aug = AugmentConfig(flip=False, crop=False, brightness=0, contrast=0, saturation=0, hue=0, holdout=(0.2, 0.4))
-    ds = SequenceDataset(data_root, pose="gt", augment=aug, fill="linear", seed=3)
+    ds = SequenceDataset(data_root, pose="gt", augment=aug, prior="linear", seed=3)
     item = ds[1]
     s_in, s_all = item["sparse"][0], item["sparse_all"][0]
     n_all, n_in = int((s_all > 0).sum()), int((s_in > 0).sum())
     assert 0.6 * n_all - 1 <= n_in <= 0.8 * n_all + 1
     assert torch.equal(s_in[s_in > 0], s_all[s_in > 0])  # kept points unchanged
-    torch.testing.assert_close(item["fill"][0], torch.from_numpy(linear_fill(s_in.numpy())))  # fill of the input
+    torch.testing.assert_close(item["prior"], torch.from_numpy(prior_maps(s_in.numpy())))  # of the input
     assert torch.equal(ds[1]["sparse"], s_in[None])  # a function of (seed, epoch, index)
     plain = SequenceDataset(data_root, pose="gt")[1]
-    assert torch.equal(plain["sparse"], plain["sparse_all"]) and "fill" not in plain
+    assert torch.equal(plain["sparse"], plain["sparse_all"]) and "prior" not in plain
     with pytest.raises(ValueError, match="holdout"):
         SequenceDataset(data_root, pose="gt", augment=AugmentConfig(holdout=(0.5, 1.0)))
 
@@ -223,7 +260,7 @@ def test_crop_reaches_the_dataset_with_exact_intrinsics(data_root, tmp_path):
     tr = train.Trainer(cfg)
     assert tr.dataset.crop == (48, 32)
     item = tr.dataset[0]
-    assert item["rgb"].shape == (3, 32, 48) and item["fill"].shape == (1, 32, 48)
+    assert item["rgb"].shape == (3, 32, 48) and item["prior"].shape == (2, 32, 48)
     seq = tr.dataset.sequences[0]
     K = crop_intrinsics(resize_intrinsics(seq.K, seq.image_size, (48, 64)), (48 - 32) // 2, (64 - 48) // 2)
     np.testing.assert_allclose(item["K"].numpy(), K, rtol=1e-6)
@@ -283,3 +320,25 @@ def test_cli_train_uses_the_recipe_and_none_clears_a_field(data_root, tmp_path, 
     assert cfg["crop"] == [48, 32] and cfg["full_res"] is False and cfg["width"] == 0.25
     with pytest.raises(SystemExit):
         cli.main(["train", str(data_root), "--out", str(out), "--holdout", "0.1"])
+
+
+def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_path):
+    import warnings
+
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+                            pose="gt", batch_size=2, steps=1, progress=False)
+    train.Trainer(cfg).fit()
+    ckpt = train.load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert 0 < ckpt["density"] < 1
+    pred = train.ModelPredictor(tmp_path / "run" / "checkpoint.pt")
+    item = SequenceDataset(data_root, pose="gt", size=(64, 48))[0]
+    rgb = (item["rgb"].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+    sparse = item["sparse"][0].numpy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pred(rgb, sparse)  # the training density: no warning
+    few = np.zeros_like(sparse)
+    few[10:40:10, 10:60:10] = 2.0  # 15 points: far below the training density
+    assert (few > 0).mean() < ckpt["density"] / 2
+    with pytest.warns(UserWarning, match="training data's"):
+        pred(rgb, few)
