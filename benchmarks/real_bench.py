@@ -120,12 +120,9 @@ def main() -> None:
     for r in rows:
         r["/ nn"] = r["rmse"] / nn_rmse
     (args.out / "results.json").write_text(json.dumps(rows, indent=2))
-    cols = list(rows[0])
     print(f"\n{args.val_data}: {args.budget:.0f} s of CPU training per run, {args.threads} threads, seed {args.seed} "
           f"(metres; rmse_far: pixels > {args.far:g} px from every sparse point)\n")
-    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
-    for r in rows:
-        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+    print(evaluate.markdown_table(rows))
 
 
 if __name__ == "__main__":

@@ -89,12 +89,9 @@ def main() -> None:
                      **{k: res["mean"][k] for k in keys}})
         print(rows[-1], flush=True)
 
-    cols = list(rows[0])
     print(f"\nheld-out synthetic sequences, {args.budget:.0f} s of training per variant, pose={args.pose}, "
           f"{args.threads} threads (metres; delta1 in %)\n")
-    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
-    for r in rows:
-        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+    print(evaluate.markdown_table(rows))
 
 
 if __name__ == "__main__":

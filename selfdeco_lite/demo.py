@@ -91,11 +91,9 @@ def _frames_figure(seq: io.Sequence, n: int = 3):
 
 
 def _table(rows: list[dict]) -> str:
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
-    return "\n".join(lines)
+    from .evaluate import markdown_table
+
+    return markdown_table(rows)
 
 
 def _pose_stage(seqs: list[Path], progress: bool) -> dict:

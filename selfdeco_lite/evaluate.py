@@ -35,7 +35,7 @@ from .download import progress
 from .geometry import sample_sparse
 from .metrics import METRIC_KEYS, aggregate_metrics, depth_metrics, to_units, unit_labels
 
-__all__ = ["Predictor", "make_predictor", "predict", "kitti_interpolate_background", "evaluate_folder",
+__all__ = ["Predictor", "make_predictor", "predict", "markdown_table", "kitti_interpolate_background", "evaluate_folder",
            "evaluate_nyuv2", "evaluate_kitti", "format_table", "write_results", "add_cli", "cmd_evaluate"]
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], "np.ndarray | torch.Tensor"]
@@ -247,6 +247,15 @@ def evaluate_kitti(root: str | Path, predictor: Predictor, quantize: bool = True
 
 
 # ----------------------------------------------------------------------------- reporting
+
+
+def markdown_table(rows: Sequence[dict], digits: int = 3) -> str:
+    """Rows of dicts as a Markdown table: the union of their keys as columns, floats to ``digits`` places."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    fmt = lambda v: f"{v:.{digits}f}" if isinstance(v, float) else str(v)  # noqa: E731
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)
 
 
 def format_table(results: dict | Sequence[dict], names: Sequence[str] | None = None, digits: int = 3) -> str:

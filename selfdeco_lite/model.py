@@ -260,12 +260,18 @@ class DepthEncoder(nn.Module):
     def forward(self, depth: Tensor, mask: Tensor) -> list[Tensor]:
         return self.features(depth, mask)[1]
 
-    def features(self, depth: Tensor, mask: Tensor) -> tuple[Tensor, list[Tensor]]:
-        """``(stem output (B, c0, H, W), the five stage outputs)``: the stem feeds the full-resolution skip."""
+    def features(self, depth: Tensor, mask: Tensor, post=None) -> tuple[Tensor, list[Tensor]]:
+        """``(stem output (B, c0, H, W), the five stage outputs)``: the stem feeds the full-resolution skip.
+
+        ``post``: optional five callables ``x -> x'`` applied to each stage's output *inside* the encoder
+        (the next stage sees ``x'``), e.g. SelfDeco's image-guided PACs.
+        """
         x, m = self.stem(depth, mask)
         stem, feats = x, []
-        for stage in self.stages:
+        for i, stage in enumerate(self.stages):
             x, m = stage(x, m)
+            if post is not None:
+                x = post[i](x)
             feats.append(x)
         return stem, feats
 
@@ -385,6 +391,12 @@ class SelfDeco(nn.Module):
             outputs, ``sigma_r`` (a bounded multiplicative residual, zero-initialised) and ``sigma_f``
             (the paper's sigmoid inverse depth, started at ``init_depth``).
         prior_bound: ``b``, the largest log-factor the residual can apply (``exp(1) = 2.7x``).
+        outside_bound: with a prior, outside the hull: ``None`` = the free sigmoid output; a number = a
+            correction of the (nearest-extrapolated) fill up to ``exp(outside_bound)``, zero-initialised.
+        pac_in_encoder: ``2es-1dp`` only. ``True`` (the paper, Sec. III-B.2: "guidance for the PACs in the
+            depth encoder"): each depth-encoder stage's output is filtered by its PAC, guided by the RGB
+            encoder's features at that scale, before the next stage reads it; ``False``: the encoder runs
+            unguided and the PACs filter only the skip features sent to the decoder.
 
     With a prior, at scale ``s`` (fill ``P_s`` and mask ``w_s`` area-averaged to that scale):
 
@@ -405,7 +417,8 @@ class SelfDeco(nn.Module):
     def __init__(self, variant: str = "2es-1dp", encoder: str = "resnet34", min_depth: float = 0.1,
                  max_depth: float = 10.0, width: float = 1.0, guide_channels: int = 16,
                  pac_kernel_size: int = 3, init_depth: float | None = None, full_res: bool = True,
-                 prior: str | None = None, prior_bound: float = 1.0, outside_bound: float | None = None) -> None:
+                 prior: str | None = None, prior_bound: float = 1.0, outside_bound: float | None = None,
+                 pac_in_encoder: bool = True) -> None:
         super().__init__()
         from .baselines import FILLS
 
@@ -420,6 +433,7 @@ class SelfDeco(nn.Module):
         self.variant, self.min_depth, self.max_depth, self.width = variant, float(min_depth), float(max_depth), width
         self.prior, self.prior_bound, self.full_res = prior, float(prior_bound), bool(full_res)
         self.outside_bound = None if outside_bound is None else float(outside_bound)
+        self.pac_in_encoder = bool(pac_in_encoder)
         extra = 2 if prior is not None else 0  # log-fill and its mask
         self.rgb_encoder = ResNetEncoder(encoder, (4 if variant == "1e-1d" else 3) + extra, width)
         rgb_ch = self.rgb_encoder.channels
@@ -524,9 +538,13 @@ class SelfDeco(nn.Module):
             if self.rgb_full is not None:
                 full = self.rgb_full(x_in)
         else:
-            stem, f_d = self.depth_encoder.features(x_d, mask)
-            if self.fusion is not None:
-                f_d = [fuse(d, r) for fuse, d, r in zip(self.fusion, f_d, f_rgb)]
+            if self.fusion is not None and self.pac_in_encoder:  # the paper: PACs inside the depth encoder
+                post = [lambda d, fuse=fuse, r=r: fuse(d, r) for fuse, r in zip(self.fusion, f_rgb)]
+                stem, f_d = self.depth_encoder.features(x_d, mask, post)
+            else:
+                stem, f_d = self.depth_encoder.features(x_d, mask)
+                if self.fusion is not None:  # PAC on the skips only (the depth encoder runs unguided)
+                    f_d = [fuse(d, r) for fuse, d, r in zip(self.fusion, f_d, f_rgb)]
             skips = [torch.cat([r, d], dim=1) for r, d in zip(f_rgb, f_d)]
             if self.rgb_full is not None:
                 full = torch.cat([self.rgb_full(x_in), stem], dim=1)

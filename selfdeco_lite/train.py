@@ -84,6 +84,7 @@ class TrainConfig:
     init_depth: float | None = _f(None, "start the sigmoid output at this depth, metres (beyond the paper; none: "
                                   "the sigmoid midpoint); with a prior: its free output, outside the fill's hull")
     full_res: bool = _f(True, "the decoder's full-resolution skip (Ma et al. 2019)")
+    pac_in_encoder: bool = _f(True, "2es-1dp: PACs inside the depth encoder (the paper), else on the decoder's skips only")
     prior: str | None = _f(None, "beyond the paper: correct a classical fill of the sparse input (linear, nearest) "
                            "instead of predicting depth from scratch; none: the paper's network", choices=("linear", "nearest"))
     prior_bound: float = _f(1.0, "with a prior: the largest log-factor of the correction (exp(b) times the fill)")
@@ -253,7 +254,8 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
 
     model = SelfDeco(variant=cfg.variant, encoder=cfg.encoder, min_depth=cfg.min_depth, max_depth=cfg.max_depth,
                      width=cfg.width, init_depth=cfg.init_depth, full_res=cfg.full_res, prior=cfg.prior,
-                     prior_bound=cfg.prior_bound, outside_bound=cfg.outside_bound)
+                     prior_bound=cfg.prior_bound, outside_bound=cfg.outside_bound,
+                     pac_in_encoder=cfg.pac_in_encoder)
     if cfg.imagenet_weights:
         load_imagenet_weights(model, cfg.imagenet_weights)
     return model
@@ -330,6 +332,8 @@ class Trainer:
                                                pose="gt" if pose == "gt" else _no_pose, augment=None, with_gt=True,
                                                seed=cfg.seed, prior=cfg.prior)
         self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
+        self.density: float | None = None  # of the training inputs, stored in checkpoints (see ModelPredictor)
+        self._check_depth_range()
         if len(self.sampler) < cfg.batch_size:
             raise ValueError(f"batch_size: {cfg.batch_size} is more than the {len(self.sampler)} training samples "
                              f"per process (frames with all sources {cfg.offsets}); lower --batch-size or add data")
@@ -345,7 +349,6 @@ class Trainer:
         halve = cfg.lr_halve_every * (self.steps_per_epoch if cfg.lr_schedule_unit == "epoch" else 1)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: 0.5 ** (step // max(1, halve)))
         self.step = self.epoch = self.batch_in_epoch = 0
-        self.density: float | None = None  # of the training inputs, stored in checkpoints (see ModelPredictor)
         self.history: list[dict] = []
         if resume:
             self._resume()
@@ -359,14 +362,24 @@ class Trainer:
     def checkpoint_path(self) -> Path:
         return self.out / "checkpoint.pt"
 
-    def sparse_density(self, n: int = 16) -> float:
-        """Mean fraction of pixels with a sparse measurement over (up to) ``n`` training samples."""
+    def _sparse_stats(self, n: int = 16) -> tuple[float, float]:
+        """(mean fraction of pixels with a measurement, fraction of measurements beyond ``max_depth``) over
+        (up to) ``n`` training samples spread over the data."""
         idx = np.linspace(0, len(self.dataset) - 1, min(n, len(self.dataset))).round().astype(int)
-        return float(np.mean([float((self.dataset[int(i)]["sparse_all"] > 0).float().mean()) for i in idx]))
+        sparse = [self.dataset.sequences[k].frame(t).sparse for k, t in (self.dataset.items[int(i)] for i in idx)]
+        density = float(np.mean([(s > 0).mean() for s in sparse]))
+        values = np.concatenate([s[s > 0] for s in sparse]) if any((s > 0).any() for s in sparse) else np.zeros(1)
+        return density, float((values > self.cfg.max_depth).mean())
+
+    def _check_depth_range(self) -> None:
+        density, beyond = self._sparse_stats()
+        self.density = density
+        if beyond > 0.01:
+            raise ValueError(f"max_depth: {beyond:.1%} of the sparse depths of the training data are beyond "
+                             f"max_depth = {self.cfg.max_depth:g} m, where the network's output saturates; use "
+                             "--max-depth 90 (and --min-depth 1) for KITTI-like outdoor data, about 10 m indoors")
 
     def state(self) -> dict:
-        if self.density is None:
-            self.density = self.sparse_density()
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "density": self.density,
                 "scheduler": self.scheduler.state_dict(), "step": self.step, "epoch": self.epoch,
                 "batch_in_epoch": self.batch_in_epoch, "rng": _rng_state(),
@@ -554,10 +567,17 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
 # ----------------------------------------------------------------------------- inference
 
 
+_ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": None}
+"""How the network was built before these config fields existed (older checkpoints lack them)."""
+
+
 def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> torch.nn.Module:
     """The trained network of a checkpoint, in eval mode on ``device``."""
     ckpt = load_checkpoint(checkpoint, map_location=device)
-    cfg = TrainConfig(**{**json.loads(ckpt["config"]), "imagenet_weights": None})
+    saved = json.loads(ckpt["config"])
+    for key, before in _ARCHITECTURE_BEFORE.items():  # checkpoints written before the field existed
+        saved.setdefault(key, before)
+    cfg = TrainConfig(**{**saved, "imagenet_weights": None})
     for key in _TUPLE_KEYS:
         if getattr(cfg, key) is not None:
             setattr(cfg, key, tuple(getattr(cfg, key)))

@@ -342,3 +342,39 @@ def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_p
     assert (few > 0).mean() < ckpt["density"] / 2
     with pytest.warns(UserWarning, match="training data's"):
         pred(rgb, few)
+
+
+@pytest.mark.parametrize("in_encoder", [True, False])
+def test_pac_placement_inside_the_depth_encoder(in_encoder):
+    """The paper's PACs sit in the depth encoder: stage 2 reads stage 1's PAC-filtered features."""
+    torch.manual_seed(0)
+    model = SelfDeco("2es-1dp", "resnet18", width=0.25, pac_in_encoder=in_encoder).eval()
+    rgb, sparse = _inputs(b=1, h=64, w=64)
+    seen = []
+    model.depth_encoder.stages[1].register_forward_hook(lambda m, i, o: seen.append(i[0].clone()))
+    with torch.no_grad():
+        model(rgb, sparse)
+        model.fusion[0].pac.weight.mul_(2.0)  # change only the first PAC
+        model(rgb, sparse)
+    assert (not torch.equal(seen[0], seen[1])) == in_encoder
+
+
+def test_checkpoints_from_before_a_field_existed_load_as_they_were_built(data_root, tmp_path):
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+                            pose="gt", batch_size=2, steps=1, progress=False)
+    train.Trainer(cfg).fit()
+    path = tmp_path / "run" / "checkpoint.pt"
+    assert train.load_model(path).pac_in_encoder is True
+    ckpt = train.load_checkpoint(path)
+    old = json.loads(ckpt["config"])
+    del old["pac_in_encoder"]
+    ckpt["config"] = json.dumps(old)
+    torch.save(ckpt, path)
+    assert train.load_model(path).pac_in_encoder is False  # the behaviour before the field existed
+
+
+def test_training_data_beyond_max_depth_is_a_clear_error(data_root, tmp_path):
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+                            pose="gt", batch_size=2, steps=1, progress=False, max_depth=1.0, min_depth=0.05)
+    with pytest.raises(ValueError, match="max-depth 90"):
+        train.Trainer(cfg)
