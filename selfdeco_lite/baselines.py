@@ -175,20 +175,30 @@ def fill(sparse: np.ndarray, method: str = "linear") -> np.ndarray:
     raise ValueError(f"method: expected one of {FILLS}, got {method!r}")
 
 
-def prior_maps(sparse: np.ndarray, method: str = "linear") -> np.ndarray:
-    """The network prior's inputs: ``(2, H, W)`` float32 = (the fill in metres, the interpolation mask).
+def prior_maps(sparse: np.ndarray, method: str = "linear", reach: float = 0.15) -> np.ndarray:
+    """The network prior's inputs: ``(2, H, W)`` float32 = (the fill in metres, its trust weight ``w``).
 
-    The mask is 1 inside the convex hull of the measured pixels, where a classical fill *interpolates*
-    between measurements, and 0 outside it, where it can only extrapolate (the top of a LiDAR image,
-    beyond the last scan line): there a model with a prior predicts depth freely.
+    ``w = 1`` inside the convex hull of the measured pixels, where a classical fill *interpolates*
+    between measurements. Outside it the fill only extrapolates the nearest point, and ``w`` falls off
+    with the distance ``delta`` to the nearest measured pixel: ``w = max(0, 1 - delta / r)`` with
+    ``r = reach * sqrt(H^2 + W^2)`` (``reach = 0`` gives the bare hull mask); where ``w = 0`` (far from
+    every measurement, e.g. a ceiling above the LiDAR's top scan line) a model with a prior predicts depth
+    freely.
     """
     if method not in FILLS:
         raise ValueError(f"method: expected one of {FILLS}, got {method!r}")
+    if not reach >= 0:
+        raise ValueError(f"reach: expected a fraction of the image diagonal >= 0, got {reach}")
     s = _check_sparse(sparse)
     values, inside = _delaunay(s)
     near = s.reshape(-1)[_nearest_index(s > 0)].reshape(s.shape)
     dense = np.where(inside, values, near) if method == "linear" else near
-    return np.stack([dense, inside]).astype(np.float32)
+    w = inside.astype(np.float32)
+    if reach > 0:
+        dist = cv2.distanceTransform((s <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        r = reach * float(np.hypot(*s.shape))
+        w = np.where(inside, 1.0, np.clip(1.0 - dist / r, 0.0, 1.0))
+    return np.stack([dense, w]).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- IP-Basic

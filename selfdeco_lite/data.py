@@ -110,6 +110,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         seed: augmentation seed.
         prior: also return ``prior``, the (fill, mask) maps (:func:`selfdeco_lite.baselines.prior_maps`,
             ``"linear"`` or ``"nearest"``) of the network's sparse input, for a model with a prior; ``None``: none.
+        prior_reach: the prior's ``reach`` (:func:`selfdeco_lite.baselines.prior_maps`).
 
     Each item is a dict: ``rgb`` (3,H,W) float [0,1] target, ``rgb_aug`` (3,H,W) network input,
     ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres (the network's input), ``sparse_all`` (1,H,W)
@@ -122,7 +123,7 @@ class SequenceDataset(torch.utils.data.Dataset):
                  size: tuple[int, int] | None = None, crop: tuple[int, int] | None = None,
                  pose: str | PoseReader = "pnp", pnp_method: str = "xfeat",
                  augment: AugmentConfig | None = None, with_gt: bool = False, seed: int = 0,
-                 prior: str | None = None):
+                 prior: str | None = None, prior_reach: float = 0.15):
         if isinstance(roots, (str, Path)):
             roots = io.find_sequences(roots)
             if not roots:
@@ -135,7 +136,7 @@ class SequenceDataset(torch.utils.data.Dataset):
 
         if prior is not None and prior not in FILLS:
             raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
-        self.prior = prior
+        self.prior, self.prior_reach = prior, float(prior_reach)
         if augment is not None and augment.holdout:
             lo, hi = augment.holdout
             if not 0 <= lo <= hi < 1:
@@ -240,7 +241,7 @@ class SequenceDataset(torch.utils.data.Dataset):
             if not (sparse_in > 0).any():
                 raise ValueError(f"{seq.root}: frame {t} has no sparse point (after resizing/cropping); "
                                  "a model with a prior needs at least one")
-            item["prior"] = torch.from_numpy(prior_maps(sparse_in, self.prior))
+            item["prior"] = torch.from_numpy(prior_maps(sparse_in, self.prior, self.prior_reach))
         if self.with_gt:
             item["gt"] = torch.from_numpy(self._image(frame.gt, geo, "gt"))[None].float()
         return item

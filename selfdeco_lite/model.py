@@ -385,12 +385,15 @@ class SelfDeco(nn.Module):
         prior: beyond the paper -- ``None`` (the paper: the sigmoid *is* the inverse depth) or a classical
             fill of the sparse input (``"linear"``, ``"nearest"``, :func:`selfdeco_lite.baselines.prior_maps`)
             that the network *corrects* where the fill interpolates, i.e. inside the convex hull of the
-            measurements (mask ``w = 1``), while outside it (``w = 0``, where a fill can only
-            extrapolate) the network predicts depth freely as in the paper. The log-fill and ``w`` are
+            measurements (weight ``w = 1``), while far outside it (``w = 0``, where a fill can only
+            extrapolate) the network predicts depth freely as in the paper; ``w`` falls off linearly
+            with the distance to the nearest point in between (``prior_reach``). The log-fill and ``w`` are
             extra input channels of the RGB encoder and of the full-resolution skip; every head has two
             outputs, ``sigma_r`` (a bounded multiplicative residual, zero-initialised) and ``sigma_f``
             (the paper's sigmoid inverse depth, started at ``init_depth``).
         prior_bound: ``b``, the largest log-factor the residual can apply (``exp(1) = 2.7x``).
+        prior_reach: with a prior, how far outside the hull the fill is still trusted
+            (:func:`selfdeco_lite.baselines.prior_maps`), as a fraction of the image diagonal.
         outside_bound: with a prior, outside the hull: ``None`` = the free sigmoid output; a number = a
             correction of the (nearest-extrapolated) fill up to ``exp(outside_bound)``, zero-initialised.
         pac_in_encoder: ``2es-1dp`` only. ``True`` (the paper, Sec. III-B.2: "guidance for the PACs in the
@@ -418,7 +421,7 @@ class SelfDeco(nn.Module):
                  max_depth: float = 10.0, width: float = 1.0, guide_channels: int = 16,
                  pac_kernel_size: int = 3, init_depth: float | None = None, full_res: bool = True,
                  prior: str | None = None, prior_bound: float = 1.0, outside_bound: float | None = None,
-                 pac_in_encoder: bool = True) -> None:
+                 pac_in_encoder: bool = True, prior_reach: float = 0.15) -> None:
         super().__init__()
         from .baselines import FILLS
 
@@ -434,6 +437,7 @@ class SelfDeco(nn.Module):
         self.prior, self.prior_bound, self.full_res = prior, float(prior_bound), bool(full_res)
         self.outside_bound = None if outside_bound is None else float(outside_bound)
         self.pac_in_encoder = bool(pac_in_encoder)
+        self.prior_reach = float(prior_reach)
         extra = 2 if prior is not None else 0  # log-fill and its mask
         self.rgb_encoder = ResNetEncoder(encoder, (4 if variant == "1e-1d" else 3) + extra, width)
         rgb_ch = self.rgb_encoder.channels
@@ -509,7 +513,7 @@ class SelfDeco(nn.Module):
         for s in sparse[:, 0].detach().cpu().numpy():
             if not (s > 0).any():
                 raise ValueError("sparse: an image without any measurement; a prior model needs at least one point")
-            maps.append(torch.from_numpy(prior_maps(s, self.prior)))
+            maps.append(torch.from_numpy(prior_maps(s, self.prior, self.prior_reach)))
         return torch.stack(maps).to(device=sparse.device, dtype=sparse.dtype)
 
     def forward(self, rgb: Tensor, sparse: Tensor, prior: Tensor | None = None) -> dict[str, Tensor | list[Tensor]]:

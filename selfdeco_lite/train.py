@@ -88,6 +88,8 @@ class TrainConfig:
     prior: str | None = _f(None, "beyond the paper: correct a classical fill of the sparse input (linear, nearest) "
                            "instead of predicting depth from scratch; none: the paper's network", choices=("linear", "nearest"))
     prior_bound: float = _f(1.0, "with a prior: the largest log-factor of the correction (exp(b) times the fill)")
+    prior_reach: float = _f(0.15, "with a prior: outside the hull of the points the fill is trusted up to this "
+                            "fraction of the image diagonal from the nearest point, fading linearly")
     outside_bound: float | None = _f(None, "with a prior, outside the hull of the points: none = predict depth freely "
                                      "(from init_depth), a number = also a correction of the fill, up to exp(this)")
     imagenet_weights: str | None = _f(None, "torchvision-format ResNet state dict to initialise the RGB encoder")
@@ -149,15 +151,16 @@ class TrainConfig:
 
 
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
-                        lr_halve_every=400, prior="linear", outside_bound=3.0, holdout=None, lambda_d=1e-3,
+                        lr_halve_every=400, prior="linear", outside_bound=3.0, prior_reach=0.0, holdout=None, lambda_d=1e-3,
                         offsets=(-1, 1), log_every=10)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
 network learns to correct -- by at most a factor e inside the convex hull of the sparse points, where
 the fill interpolates, and by up to e^3 outside it, where the fill only extrapolates the nearest point
-(``prior``, ``prior_bound``, ``outside_bound``). The untrained network is the fill. The paper's recipe
-(the :class:`TrainConfig` defaults) stays the one for GPUs."""
+(``prior``, ``prior_bound``, ``outside_bound``; ``prior_reach = 0``: the bare hull). The untrained
+network is the fill, and training improves on it. The paper's recipe (the :class:`TrainConfig` defaults)
+stays the one for GPUs."""
 
 RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
 """Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""
@@ -255,7 +258,7 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
     model = SelfDeco(variant=cfg.variant, encoder=cfg.encoder, min_depth=cfg.min_depth, max_depth=cfg.max_depth,
                      width=cfg.width, init_depth=cfg.init_depth, full_res=cfg.full_res, prior=cfg.prior,
                      prior_bound=cfg.prior_bound, outside_bound=cfg.outside_bound,
-                     pac_in_encoder=cfg.pac_in_encoder)
+                     pac_in_encoder=cfg.pac_in_encoder, prior_reach=cfg.prior_reach)
     if cfg.imagenet_weights:
         load_imagenet_weights(model, cfg.imagenet_weights)
     return model
@@ -325,12 +328,12 @@ class Trainer:
         augment = AugmentConfig(holdout=cfg.holdout) if cfg.augment else None
         self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                                        pnp_method=cfg.pnp_method, augment=augment,
-                                       with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior)
+                                       with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior, prior_reach=cfg.prior_reach)
         self.val_dataset = None
         if cfg.val_data:
             self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size,
                                                pose="gt" if pose == "gt" else _no_pose, augment=None, with_gt=True,
-                                               seed=cfg.seed, prior=cfg.prior)
+                                               seed=cfg.seed, prior=cfg.prior, prior_reach=cfg.prior_reach)
         self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
         self.density: float | None = None  # of the training inputs, stored in checkpoints (see ModelPredictor)
         self._check_depth_range()
@@ -567,7 +570,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
 # ----------------------------------------------------------------------------- inference
 
 
-_ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": None}
+_ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": None, "prior_reach": 0.0}
 """How the network was built before these config fields existed (older checkpoints lack them)."""
 
 
@@ -591,12 +594,12 @@ class ModelPredictor:
 
     The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
     The first input whose sparse density (measured pixels per pixel) differs from the training data's by
-    more than a factor of 2 raises a ``UserWarning``: unnormalised sparse convolutions respond to density,
+    more than a factor of 3 raises a ``UserWarning`` (LiDAR frames of one dataset vary by up to 2x): unnormalised sparse convolutions respond to density,
     so e.g. training at 640x480 and evaluating 500 points on the 304x228 NYUv2 crop (4.4x denser) is a
     different input distribution.
     """
 
-    DENSITY_TOLERANCE = 2.0
+    DENSITY_TOLERANCE = 3.0
 
     def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
         self.checkpoint = str(checkpoint)

@@ -21,7 +21,7 @@ from selfdeco_lite.baselines import linear_fill, make_baseline, nearest_fill, pr
 from selfdeco_lite.data import AugmentConfig, SequenceDataset
 from selfdeco_lite.geometry import crop_intrinsics, resize_intrinsics
 from selfdeco_lite.losses import erode_valid, photometric, total_loss
-from selfdeco_lite.model import SelfDeco
+from selfdeco_lite.model import SelfDeco, sigmoid_to_inv_depth
 
 
 @pytest.fixture(scope="module")
@@ -80,17 +80,18 @@ def _inputs(b=2, h=40, w=56, seed=0):
 @pytest.mark.parametrize("variant", ["1e-1d", "2es-1dp"])
 def test_untrained_prior_model_outputs_the_fill_inside_the_hull_and_init_depth_outside(variant):
     torch.manual_seed(0)
-    model = SelfDeco(variant, "resnet18", width=0.25, prior="linear", init_depth=3.0).eval()
+    model = SelfDeco(variant, "resnet18", width=0.25, prior="linear", init_depth=3.0, prior_reach=0.0).eval()
     rgb, sparse = _inputs()
     with torch.no_grad():
         out = model(rgb, sparse)
-    expected = torch.stack([torch.from_numpy(prior_maps(s[0].numpy(), "linear")) for s in sparse])
+    expected = torch.stack([torch.from_numpy(prior_maps(s[0].numpy(), "linear", 0.0)) for s in sparse])
+    inside = expected[:, 1:] == 1
     torch.testing.assert_close(out["fill"], expected[:, :1])
     torch.testing.assert_close(out["fill_mask"], expected[:, 1:])
-    inside = expected[:, 1:] > 0.5
     assert 0.3 < float(inside.float().mean()) < 0.95  # the points leave the image border outside the hull
     torch.testing.assert_close(out["depth"][inside], expected[:, :1][inside], rtol=1e-5, atol=1e-5)
-    free = out["depth"][~inside]
+    free = out["depth"][expected[:, 1:] == 0]
+    assert free.numel() > 50
     assert 1.5 < float(free.median()) < 6.0  # the free output starts near init_depth = 3 m
     with torch.no_grad():
         torch.testing.assert_close(model(rgb, sparse, expected)["depth"], out["depth"])  # a given prior == computed
@@ -98,7 +99,7 @@ def test_untrained_prior_model_outputs_the_fill_inside_the_hull_and_init_depth_o
 
 def test_with_an_outside_bound_the_untrained_model_is_the_fill_everywhere():
     torch.manual_seed(0)
-    model = SelfDeco("2es-1dp", "resnet18", width=0.25, prior="linear", outside_bound=3.0).eval()
+    model = SelfDeco("2es-1dp", "resnet18", width=0.25, prior="linear", outside_bound=3.0, prior_reach=0.0).eval()
     rgb, sparse = _inputs()
     with torch.no_grad():
         out = model(rgb, sparse)
@@ -115,27 +116,33 @@ def test_with_an_outside_bound_the_untrained_model_is_the_fill_everywhere():
 def test_prior_maps_mark_the_convex_hull():
     s = np.zeros((20, 30), np.float32)
     s[5, 5], s[5, 25], s[15, 5], s[15, 25] = 1.0, 2.0, 3.0, 4.0
-    fill, mask = prior_maps(s, "linear")
+    fill, mask = prior_maps(s, "linear", reach=0.0)
     assert mask[5:16, 5:26].all() and mask.sum() == 11 * 21  # the hull is the rectangle
+    _, w = prior_maps(s, "linear", reach=0.2)  # r = 0.2 * hypot(20, 30) = 7.2 px
+    assert (w[5:16, 5:26] == 1).all() and 0 < w[0, 29] < 1 and w[0, 0] == pytest.approx(1 - np.hypot(5, 5) / (0.2 * np.hypot(20, 30)), abs=1e-5)
+    r = 0.2 * np.hypot(20, 30)
+    assert w[5, 28] == pytest.approx(1 - 3 / r, abs=1e-5)  # 3 px right of the point (5, 25)
+    assert w[19, 0] == pytest.approx(max(0.0, 1 - np.hypot(4, 5) / r), abs=1e-5)
     np.testing.assert_array_equal(fill, linear_fill(s))
     np.testing.assert_array_equal(prior_maps(s, "nearest")[0], nearest_fill(s))
     line = np.zeros((10, 10), np.float32)
     line[3, 1], line[3, 5] = 1.0, 2.0
-    assert prior_maps(line)[1].sum() == 0  # no triangle, no interpolation
+    assert prior_maps(line, reach=0.0)[1].sum() == 0  # no triangle, no interpolation
     with pytest.raises(ValueError, match="method"):
         prior_maps(s, "cubic")
 
 
 def test_prior_correction_is_bounded_and_trainable():
     torch.manual_seed(0)
-    model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="nearest", prior_bound=0.5)
+    model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="nearest", prior_bound=0.5, prior_reach=0.0)
     for head in model.decoder.heads:  # push every sigmoid to saturation
         torch.nn.init.constant_(head.bias, 50.0)
     rgb, sparse = _inputs()
     out = model(rgb, sparse)
-    inside = out["fill_mask"] > 0.5
+    inside, far = out["fill_mask"] == 1, out["fill_mask"] == 0
     torch.testing.assert_close(out["depth"][inside], (out["fill"] * math.exp(0.5))[inside], rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(out["depth"][~inside], torch.full_like(out["depth"][~inside], 0.1))  # sigma_f = 1
+    assert int(far.sum()) > 50
+    torch.testing.assert_close(out["depth"][far], torch.full_like(out["depth"][far], 0.1))  # sigma_f = 1
     model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")
     model(rgb, sparse)["depth"].mean().backward()
     assert model.decoder.heads[-1].weight.grad[0].abs().sum() > 0  # zero-initialised residual, but it learns
@@ -234,7 +241,7 @@ def test_holdout_hides_a_fraction_of_points_from_the_input_only(data_root):
     n_all, n_in = int((s_all > 0).sum()), int((s_in > 0).sum())
     assert 0.6 * n_all - 1 <= n_in <= 0.8 * n_all + 1
     assert torch.equal(s_in[s_in > 0], s_all[s_in > 0])  # kept points unchanged
-    torch.testing.assert_close(item["prior"], torch.from_numpy(prior_maps(s_in.numpy())))  # of the input
+    torch.testing.assert_close(item["prior"], torch.from_numpy(prior_maps(s_in.numpy())))  # of the input (reach 0.05)
     assert torch.equal(ds[1]["sparse"], s_in[None])  # a function of (seed, epoch, index)
     plain = SequenceDataset(data_root, pose="gt")[1]
     assert torch.equal(plain["sparse"], plain["sparse_all"]) and "prior" not in plain
@@ -378,3 +385,30 @@ def test_training_data_beyond_max_depth_is_a_clear_error(data_root, tmp_path):
                             pose="gt", batch_size=2, steps=1, progress=False, max_depth=1.0, min_depth=0.05)
     with pytest.raises(ValueError, match="max-depth 90"):
         train.Trainer(cfg)
+
+
+def test_prior_reach_blends_the_free_output_in_with_the_distance():
+    torch.manual_seed(0)
+    model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear", init_depth=3.0, prior_reach=0.15).eval()
+    rgb, sparse = _inputs()
+    with torch.no_grad():
+        out = model(rgb, sparse)
+    w = out["fill_mask"]
+    between = (w > 0) & (w < 1)
+    assert int(between.sum()) > 20 and bool((w == 1).any())
+    seen = {}
+    logits = model.decoder.logits
+    model.decoder.logits = lambda *a: seen.setdefault("z", logits(*a))
+    with torch.no_grad():
+        model(rgb, sparse)
+    sig = torch.sigmoid(seen["z"][0])[..., :40, :56]  # the finest scale, cropped from the padded size
+    free = 1 / sigmoid_to_inv_depth(sig[:, 1:], 0.1, 10.0)
+    corrected = out["fill"] * torch.exp(2 * sig[:, :1] - 1)  # b = 1; exactly the fill untrained
+    torch.testing.assert_close(corrected, out["fill"])
+    expected = w * corrected + (1 - w) * free
+    torch.testing.assert_close(out["depth"][between], expected[between], rtol=1e-5, atol=1e-5)
+
+
+def test_cpu_recipe_is_the_fill_correction_everywhere():
+    cfg = train.load_config(data="d", recipe="cpu")
+    assert cfg.prior == "linear" and cfg.outside_bound == 3.0 and cfg.prior_reach == 0.0 and cfg.init_depth is None
