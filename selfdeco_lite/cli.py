@@ -68,7 +68,6 @@ def _config_fields():
 
 def _flag_spec(f, tp) -> dict:
     """argparse keyword arguments for one config field, derived from its type and metadata."""
-    import types
     import typing
 
     args = typing.get_args(tp)
@@ -170,7 +169,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             cleared.append(f.name)
         elif value is not None:
             given[f.name] = value
-    cfg = load_config(args.config, clear=cleared, data=str(args.data), out=str(args.out), **given)
+    cfg = load_config(args.config, clear=cleared, default_recipe="auto", data=str(args.data), out=str(args.out),
+                      **given)
     print(f"recipe: {cfg.recipe} ({cfg.encoder} x{cfg.width:g}, {cfg.variant}, prior {cfg.prior or 'none'}, "
           f"lr {cfg.lr:g}, batch {cfg.batch_size}, device {cfg.device})", flush=True)
     try:
@@ -208,7 +208,7 @@ def _add_train(sub) -> None:
     t.add_argument("--config", type=Path, help="TOML/JSON file with TrainConfig fields")
     t.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly where it stopped")
     add_config_arguments(t)
-    t.set_defaults(func=_cmd_train, recipe="auto")
+    t.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("predict", help="complete one sparse depth map with a trained model",
                        description="Run a trained checkpoint on one RGB image and its sparse depth PNG (uint16, m x 256) "

@@ -431,8 +431,10 @@ class SelfDeco(nn.Module):
             raise ValueError(f"min_depth, max_depth: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
         if prior is not None and prior not in FILLS:
             raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
-        if not prior_bound > 0:
-            raise ValueError(f"prior_bound: expected a positive log-factor, got {prior_bound}")
+        if not prior_bound > 0 or (outside_bound is not None and not outside_bound > 0):
+            raise ValueError(f"prior_bound, outside_bound: expected positive log-factors, got {prior_bound}, {outside_bound}")
+        if not prior_reach >= 0:
+            raise ValueError(f"prior_reach: expected a fraction of the image diagonal >= 0, got {prior_reach}")
         self.variant, self.min_depth, self.max_depth, self.width = variant, float(min_depth), float(max_depth), width
         self.prior, self.prior_bound, self.full_res = prior, float(prior_bound), bool(full_res)
         self.outside_bound = None if outside_bound is None else float(outside_bound)

@@ -142,6 +142,9 @@ class TrainConfig:
             raise ValueError("batch_size, steps and epochs must be positive")
         if self.prior is not None and self.prior not in FILLS:
             raise ValueError(f"prior: expected none or one of {FILLS}, got {self.prior!r}")
+        if not self.prior_reach >= 0 or (self.outside_bound is not None and not self.outside_bound > 0):
+            raise ValueError(f"prior_reach, outside_bound: expected >= 0 and > 0 (or none), got {self.prior_reach}, "
+                             f"{self.outside_bound}")
         if self.holdout is not None and not 0 <= self.holdout[0] <= self.holdout[1] < 1:
             raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
         if self.time_limit is not None and not self.time_limit > 0:
@@ -179,12 +182,14 @@ def resolve_recipe(recipe: str, device: str = "auto") -> str:
 _TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout")
 
 
-def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[str] = (), **overrides) -> TrainConfig:
+def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[str] = (), default_recipe: str = "paper",
+                **overrides) -> TrainConfig:
     """A :class:`TrainConfig`: the dataclass defaults, then its recipe's values, then a ``.toml`` /
     ``.json`` file, then ``overrides`` (``None`` values ignored), then the fields named in ``clear``
     set to ``None`` (the command line's ``--field none``).
 
-    The recipe is ``overrides["recipe"]``, else the file's ``recipe``, else ``paper``; ``auto`` is
+    The recipe is ``overrides["recipe"]``, else the file's ``recipe``, else ``default_recipe`` (the
+    command line passes ``auto``); ``auto`` is
     resolved by :func:`resolve_recipe` for the run's ``device``, and the config stores the resolved name.
     """
     values: dict = {}
@@ -203,7 +208,7 @@ def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[st
     unknown = sorted(set(values) - names)
     if unknown:
         raise ValueError(f"unknown config keys {unknown}; known: {sorted(names)}")
-    recipe = resolve_recipe(str(values.get("recipe", "paper")), str(values.get("device", "auto")))
+    recipe = resolve_recipe(str(values.get("recipe", default_recipe)), str(values.get("device", "auto")))
     values = {**RECIPES[recipe], **values, "recipe": recipe}
     bad = sorted(set(clear) - names)
     if bad:

@@ -151,6 +151,12 @@ def test_prior_correction_is_bounded_and_trainable():
 def test_prior_argument_errors():
     with pytest.raises(ValueError, match="prior"):
         SelfDeco("2es-1d", prior="bilinear")
+    with pytest.raises(ValueError, match="outside_bound"):
+        SelfDeco("2es-1d", prior="linear", outside_bound=0.0)
+    with pytest.raises(ValueError, match="prior_reach"):
+        SelfDeco("2es-1d", prior="linear", prior_reach=-1.0)
+    with pytest.raises(ValueError, match="prior_reach"):
+        train.load_config(data="d", prior_reach=-0.1)
     rgb, sparse = _inputs(b=1)
     with pytest.raises(ValueError, match="no prior"):
         SelfDeco("2es-1d", "resnet18", width=0.25)(rgb, sparse, torch.cat([sparse, sparse], 1))
@@ -412,3 +418,14 @@ def test_prior_reach_blends_the_free_output_in_with_the_distance():
 def test_cpu_recipe_is_the_fill_correction_everywhere():
     cfg = train.load_config(data="d", recipe="cpu")
     assert cfg.prior == "linear" and cfg.outside_bound == 3.0 and cfg.prior_reach == 0.0 and cfg.init_depth is None
+
+
+def test_cli_recipe_from_a_config_file_is_not_overridden_by_the_flag_default(data_root, tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    conf = tmp_path / "run.json"
+    conf.write_text(json.dumps({"recipe": "paper", "encoder": "resnet18", "width": 0.125}))
+    out = tmp_path / "run"
+    assert cli.main(["train", str(data_root), "--out", str(out), "--config", str(conf), "--steps", "1",
+                     "--size", "64x48", "--pose", "gt", "--batch-size", "2", "--quiet"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["recipe"] == "paper" and cfg["prior"] is None and cfg["lr"] == 1e-4  # the file's recipe, on a CPU
