@@ -1,7 +1,7 @@
 """The project's Table I on real frames: each lever / variant trained for a fixed CPU budget, next to the fills.
 
     python benchmarks/real_bench.py --data TRAIN --val-data VAL                 # the CPU recipe, 300 s
-    python benchmarks/real_bench.py --data TRAIN --val-data VAL --budget 600 --runs recipe no-holdout paper
+    python benchmarks/real_bench.py --data TRAIN --val-data VAL --budget 600 --runs recipe holdout paper-net
     python benchmarks/real_bench.py --data TRAIN --val-data VAL --runs 1e-1d 2e-1d 2es-1d 2es-1dp
 
 ``TRAIN`` is a folder of sequence folders with a PnP pose cache (``python -m selfdeco_lite poses TRAIN``);
@@ -30,13 +30,14 @@ from selfdeco_lite.metrics import aggregate_metrics, depth_metrics
 
 RUNS: dict[str, dict] = {
     "recipe": {},
-    "no-holdout": {"holdout": None},
+    "holdout": {"holdout": (0.1, 0.4), "lambda_d": 1e-2},
+    "free-outside": {"outside_bound": None, "init_depth": 3.0, "prior_reach": 0.15},
     "no-photo": {"lambda_p": 0.0},
     "lambda-d-1e-3": {"lambda_d": 1e-3},
     "lambda-d-3e-2": {"lambda_d": 3e-2},
     "nearest-prior": {"prior": "nearest"},
     "no-full-res": {"full_res": False},
-    "paper-net": {"prior": None, "holdout": None, "init_depth": 3.0, "lambda_d": 1e-3},
+    "paper-net": {"prior": None, "outside_bound": None, "prior_reach": 0.15, "init_depth": 3.0},
     "1e-1d": {"variant": "1e-1d"}, "2e-1d": {"variant": "2e-1d"}, "2es-1d": {"variant": "2es-1d"},
     "2es-1dp": {"variant": "2es-1dp"},
 }
@@ -106,9 +107,10 @@ def main() -> None:
     extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     for run in args.runs:
         out = args.out / (run + args.tag)
-        cfg = train.load_config(None, recipe="cpu", data=str(args.data), out=str(out), time_limit=args.budget,
-                                steps=10**9, checkpoint_every=10**9, progress=False, seed=args.seed,
-                                **{**RUNS[run], **extra})
+        overrides = {**RUNS[run], **extra}
+        cfg = train.load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None],
+                                data=str(args.data), out=str(out), time_limit=args.budget, steps=10**9,
+                                checkpoint_every=10**9, progress=False, seed=args.seed, **overrides)
         tr = train.Trainer(cfg)
         t0 = time.perf_counter()
         tr.fit()

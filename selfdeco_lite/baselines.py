@@ -156,10 +156,14 @@ def linear_fill(sparse: np.ndarray) -> np.ndarray:
     Convention: pixel centres at integer ``(u, v)``. Uses matplotlib's triangulation (Qhull) and
     triangle finder; about 12 ms for 500 points at 270x180 on one core.
     """
-    s = _check_sparse(sparse)
+    return _linear_and_hull(_check_sparse(sparse))[0]
+
+
+def _linear_and_hull(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`linear_fill` of checked ``s`` (H, W) float32, the convex-hull mask (H, W) bool)."""
     values, inside = _delaunay(s)
     near = s.reshape(-1)[_nearest_index(s > 0)].reshape(s.shape)
-    return np.where(inside, values, near).astype(np.float32)
+    return np.where(inside, values, near).astype(np.float32), inside
 
 
 FILLS = ("nearest", "linear")
@@ -190,9 +194,9 @@ def prior_maps(sparse: np.ndarray, method: str = "linear", reach: float = 0.15) 
     if not reach >= 0:
         raise ValueError(f"reach: expected a fraction of the image diagonal >= 0, got {reach}")
     s = _check_sparse(sparse)
-    values, inside = _delaunay(s)
-    near = s.reshape(-1)[_nearest_index(s > 0)].reshape(s.shape)
-    dense = np.where(inside, values, near) if method == "linear" else near
+    dense, inside = _linear_and_hull(s)
+    if method == "nearest":
+        dense = nearest_fill(s)
     w = inside.astype(np.float32)
     if reach > 0:
         dist = cv2.distanceTransform((s <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)

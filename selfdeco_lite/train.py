@@ -55,8 +55,6 @@ class NonFiniteLossError(RuntimeError):
 
 def _f(default, help: str, **meta):
     """A :class:`TrainConfig` field with its command-line help (the CLI flags are generated from these)."""
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: default, metadata={"help": help, **meta})
     return field(default=default, metadata={"help": help, **meta})
 
 
@@ -579,9 +577,9 @@ _ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": Non
 """How the network was built before these config fields existed (older checkpoints lack them)."""
 
 
-def load_model(checkpoint: str | Path, device: str | torch.device = "cpu") -> torch.nn.Module:
-    """The trained network of a checkpoint, in eval mode on ``device``."""
-    ckpt = load_checkpoint(checkpoint, map_location=device)
+def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu") -> torch.nn.Module:
+    """The trained network of a checkpoint (a path, or a dict from :func:`load_checkpoint`), in eval mode on ``device``."""
+    ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint, map_location=device)
     saved = json.loads(ckpt["config"])
     for key, before in _ARCHITECTURE_BEFORE.items():  # checkpoints written before the field existed
         saved.setdefault(key, before)
@@ -609,8 +607,9 @@ class ModelPredictor:
     def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
         self.checkpoint = str(checkpoint)
         self.device = torch.device(device)
-        self.model = load_model(checkpoint, self.device)
-        self.train_density = load_checkpoint(checkpoint).get("density")
+        ckpt = load_checkpoint(checkpoint, map_location=self.device)
+        self.model = load_model(ckpt, self.device)
+        self.train_density = ckpt.get("density")
         self._warned = False
 
     def _check_density(self, sparse: np.ndarray) -> None:

@@ -77,13 +77,19 @@ def _inputs(b=2, h=40, w=56, seed=0):
     return rgb, sparse
 
 
-@pytest.mark.parametrize("variant", ["1e-1d", "2es-1dp"])
-def test_untrained_prior_model_outputs_the_fill_inside_the_hull_and_init_depth_outside(variant):
+def _untrained(variant: str, **kw):
+    """A seeded quarter-width model in eval mode, its inputs and its output (no gradients)."""
     torch.manual_seed(0)
-    model = SelfDeco(variant, "resnet18", width=0.25, prior="linear", init_depth=3.0, prior_reach=0.0).eval()
+    model = SelfDeco(variant, "resnet18", width=0.25, **kw).eval()
     rgb, sparse = _inputs()
     with torch.no_grad():
         out = model(rgb, sparse)
+    return model, rgb, sparse, out
+
+
+@pytest.mark.parametrize("variant", ["1e-1d", "2es-1dp"])
+def test_untrained_prior_model_outputs_the_fill_inside_the_hull_and_init_depth_outside(variant):
+    model, rgb, sparse, out = _untrained(variant, prior="linear", init_depth=3.0, prior_reach=0.0)
     expected = torch.stack([torch.from_numpy(prior_maps(s[0].numpy(), "linear", 0.0)) for s in sparse])
     inside = expected[:, 1:] == 1
     torch.testing.assert_close(out["fill"], expected[:, :1])
@@ -98,11 +104,7 @@ def test_untrained_prior_model_outputs_the_fill_inside_the_hull_and_init_depth_o
 
 
 def test_with_an_outside_bound_the_untrained_model_is_the_fill_everywhere():
-    torch.manual_seed(0)
-    model = SelfDeco("2es-1dp", "resnet18", width=0.25, prior="linear", outside_bound=3.0, prior_reach=0.0).eval()
-    rgb, sparse = _inputs()
-    with torch.no_grad():
-        out = model(rgb, sparse)
+    model, rgb, sparse, out = _untrained("2es-1dp", prior="linear", outside_bound=3.0, prior_reach=0.0)
     assert float(out["fill_mask"].mean()) < 0.95
     torch.testing.assert_close(out["depth"], out["fill"], rtol=1e-5, atol=1e-5)
     for head in model.decoder.heads:  # saturate: inside exp(1) x the fill, outside exp(3) x
@@ -394,11 +396,7 @@ def test_training_data_beyond_max_depth_is_a_clear_error(data_root, tmp_path):
 
 
 def test_prior_reach_blends_the_free_output_in_with_the_distance():
-    torch.manual_seed(0)
-    model = SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear", init_depth=3.0, prior_reach=0.15).eval()
-    rgb, sparse = _inputs()
-    with torch.no_grad():
-        out = model(rgb, sparse)
+    model, rgb, sparse, out = _untrained("2es-1d", prior="linear", init_depth=3.0, prior_reach=0.15)
     w = out["fill_mask"]
     between = (w > 0) & (w < 1)
     assert int(between.sum()) > 20 and bool((w == 1).any())
