@@ -338,7 +338,8 @@ class Trainer:
                                                pose="gt" if pose == "gt" else _no_pose, augment=None, with_gt=True,
                                                seed=cfg.seed, prior=cfg.prior, prior_reach=cfg.prior_reach)
         self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
-        self.density: float | None = None  # of the training inputs, stored in checkpoints (see ModelPredictor)
+        # (min, max) measured-pixel fraction of the training inputs, stored in checkpoints (see ModelPredictor)
+        self.density: tuple[float, float] | None = None
         self._check_depth_range()
         if len(self.sampler) < cfg.batch_size:
             raise ValueError(f"batch_size: {cfg.batch_size} is more than the {len(self.sampler)} training samples "
@@ -368,14 +369,14 @@ class Trainer:
     def checkpoint_path(self) -> Path:
         return self.out / "checkpoint.pt"
 
-    def _sparse_stats(self, n: int = 16) -> tuple[float, float]:
-        """(mean fraction of pixels with a measurement, fraction of measurements beyond ``max_depth``) over
-        (up to) ``n`` training samples spread over the data."""
+    def _sparse_stats(self, n: int = 48) -> tuple[tuple[float, float], float]:
+        """((min, max) fraction of pixels with a measurement, fraction of measurements beyond ``max_depth``)
+        over (up to) ``n`` training samples spread over the data."""
         idx = np.linspace(0, len(self.dataset) - 1, min(n, len(self.dataset))).round().astype(int)
         sparse = [self.dataset.sequences[k].frame(t).sparse for k, t in (self.dataset.items[int(i)] for i in idx)]
-        density = float(np.mean([(s > 0).mean() for s in sparse]))
+        density = [float((s > 0).mean()) for s in sparse]
         values = np.concatenate([s[s > 0] for s in sparse]) if any((s > 0).any() for s in sparse) else np.zeros(1)
-        return density, float((values > self.cfg.max_depth).mean())
+        return (min(density), max(density)), float((values > self.cfg.max_depth).mean())
 
     def _check_depth_range(self) -> None:
         density, beyond = self._sparse_stats()
@@ -596,35 +597,48 @@ class ModelPredictor:
     """A trained model as an evaluation predictor: ``(rgb (H,W,3) uint8, sparse (H,W) m, K) -> depth (H,W)``.
 
     The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
-    The first input whose sparse density (measured pixels per pixel) differs from the training data's by
-    more than a factor of 3 raises a ``UserWarning`` (LiDAR frames of one dataset vary by up to 2x): unnormalised sparse convolutions respond to density,
-    so e.g. training at 640x480 and evaluating 500 points on the 304x228 NYUv2 crop (4.4x denser) is a
-    different input distribution.
+    The first input whose sparse density (measured pixels per pixel) lies more than a factor of
+    ``DENSITY_TOLERANCE`` outside the range seen in training (the checkpoint's ``density`` = (min, max))
+    raises a ``UserWarning``: unnormalised sparse convolutions respond to density, so e.g. training at 640x480
+    and evaluating 500 points on the 304x228 NYUv2 crop (4.4x denser) is a different input distribution.
+    The range, not the mean, is the reference: the frames of one LiDAR sequence vary by up to 7x (a wall
+    close to the camera, the synthetic rooms' 2.5 %-17 %).
     """
 
-    DENSITY_TOLERANCE = 3.0
+    DENSITY_TOLERANCE = 2.0
 
     def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
         self.checkpoint = str(checkpoint)
         self.device = torch.device(device)
         ckpt = load_checkpoint(checkpoint, map_location=self.device)
         self.model = load_model(ckpt, self.device)
-        self.train_density = ckpt.get("density")
+        self.train_density = self.density_range(ckpt.get("density"))
         self._warned = False
+
+    @staticmethod
+    def density_range(stored: float | tuple[float, float] | None) -> tuple[float, float] | None:
+        """A checkpoint's ``density`` as (min, max); checkpoints before the range was stored hold the mean,
+        taken as mean/1.5 .. mean*1.5 (with the tolerance: the old 3x around the mean)."""
+        if stored is None:
+            return None
+        if isinstance(stored, (int, float)):
+            return stored / 1.5, stored * 1.5
+        lo, hi = stored
+        return float(lo), float(hi)
 
     def _check_density(self, sparse: np.ndarray) -> None:
         if self._warned or not self.train_density:
             return
         density = float((np.asarray(sparse) > 0).mean())
-        ratio = density / self.train_density
-        if not 1 / self.DENSITY_TOLERANCE <= ratio <= self.DENSITY_TOLERANCE:
+        lo, hi = self.train_density
+        if not lo / self.DENSITY_TOLERANCE <= density <= hi * self.DENSITY_TOLERANCE:
             import warnings
 
             self._warned = True
-            warnings.warn(f"{self.checkpoint}: the sparse input has {density:.2%} measured pixels, {ratio:.1f}x the "
-                          f"training data's {self.train_density:.2%}; the model was trained on a different density "
-                          "(another image size or sampling?) and may be off. Evaluate at the training geometry.",
-                          UserWarning, stacklevel=3)
+            warnings.warn(f"{self.checkpoint}: the sparse input has {density:.2%} measured pixels, outside "
+                          f"{self.DENSITY_TOLERANCE:g}x the training data's range {lo:.2%}-{hi:.2%}; the model was "
+                          "trained on a different density (another image size or sampling?) and may be off. "
+                          "Evaluate at the training geometry.", UserWarning, stacklevel=3)
 
     @torch.no_grad()
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:

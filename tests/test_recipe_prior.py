@@ -344,7 +344,8 @@ def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_p
                             pose="gt", batch_size=2, steps=1, progress=False)
     train.Trainer(cfg).fit()
     ckpt = train.load_checkpoint(tmp_path / "run" / "checkpoint.pt")
-    assert 0 < ckpt["density"] < 1
+    lo, hi = ckpt["density"]  # the (min, max) measured-pixel fraction of the training inputs
+    assert 0 < lo <= hi < 1
     pred = train.ModelPredictor(tmp_path / "run" / "checkpoint.pt")
     item = SequenceDataset(data_root, pose="gt", size=(64, 48))[0]
     rgb = (item["rgb"].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
@@ -354,9 +355,30 @@ def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_p
         pred(rgb, sparse)  # the training density: no warning
     few = np.zeros_like(sparse)
     few[10:40:10, 10:60:10] = 2.0  # 15 points: far below the training density
-    assert (few > 0).mean() < ckpt["density"] / 2
-    with pytest.warns(UserWarning, match="training data's"):
+    assert (few > 0).mean() < lo / train.ModelPredictor.DENSITY_TOLERANCE
+    with pytest.warns(UserWarning, match="training data's range"):
         pred(rgb, few)
+
+
+def test_predictor_density_check_uses_the_training_range_and_reads_old_checkpoints(tmp_path):
+    """A frame as sparse as the sparsest training frame does not warn (one sequence varies 7x); a
+    checkpoint from before the range was stored (a float mean) still gets a check, 3x around the mean."""
+    import warnings
+
+    pred = train.ModelPredictor.__new__(train.ModelPredictor)
+    pred.checkpoint, pred._warned, pred.train_density = "x", False, (0.025, 0.17)
+    sparse = np.zeros((100, 100), np.float32)
+    sparse.flat[::40] = 1.0  # 2.5 %
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pred._check_density(sparse)
+    sparse[:] = 0
+    sparse.flat[::100] = 1.0  # 1 %: below 2.5 % / 2
+    with pytest.warns(UserWarning, match="outside 2x"):
+        pred._check_density(sparse)
+    assert train.ModelPredictor.density_range(0.1) == pytest.approx((0.1 / 1.5, 0.15))
+    assert train.ModelPredictor.density_range([0.02, 0.2]) == (0.02, 0.2)
+    assert train.ModelPredictor.density_range(None) is None
 
 
 @pytest.mark.parametrize("in_encoder", [True, False])
