@@ -77,7 +77,7 @@ def figure(predictor_model, baseline, val: Path, path: Path) -> None:
     gt = np.where(f.gt > 0, f.gt, np.nan)
     err = lambda d: np.where(f.gt > 0, np.abs(d - f.gt), np.nan)  # noqa: E731
     viz.save_figure(viz.depth_panels([("rgb", f.rgb), ("nearest fill", fill), ("model", pred), ("gt", gt)]), path)
-    viz.save_figure(viz.depth_panels([("|fill - gt|", err(fill)), ("|model - gt|", err(pred))], vmin=0, vmax=0.5),
+    viz.save_figure(viz.error_panels([("|fill - gt|", err(fill)), ("|model - gt|", err(pred))], vmax=0.5),
                     path.with_name(path.stem + "_error.png"))
 
 

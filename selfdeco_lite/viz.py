@@ -12,7 +12,8 @@ from typing import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["colorize_depth", "overlay_sparse", "depth_panels", "save_figure", "depth_range", "training_curves"]
+__all__ = ["colorize_depth", "overlay_sparse", "depth_panels", "error_panels", "save_figure", "depth_range",
+           "training_curves", "imshow_values"]
 
 INVALID_GREY = np.array([0.5, 0.5, 0.5])
 
@@ -57,25 +58,79 @@ def overlay_sparse(rgb: np.ndarray, sparse: np.ndarray, vmin: float | None = Non
     return img
 
 
+def _masked(img: np.ndarray, zero_invalid: bool) -> np.ma.MaskedArray:
+    """(H, W) values with non-finite (and, for depth, non-positive) pixels masked."""
+    d = np.asarray(img, dtype=np.float64)
+    bad = ~np.isfinite(d) | ((d <= 0) if zero_invalid else False)
+    return np.ma.masked_array(np.where(bad, 0.0, d), mask=bad)
+
+
+def _auto_range(values: Sequence[np.ndarray], zero_invalid: bool) -> tuple[float, float]:
+    """Depth: :func:`depth_range` over the valid pixels; errors: (0, 99th percentile of the finite values)."""
+    if zero_invalid:
+        return depth_range(*[np.where(np.isfinite(v), v, 0) for v in values])
+    finite = np.concatenate([np.asarray(v, np.float64)[np.isfinite(v)].ravel() for v in values])
+    return 0.0, float(np.percentile(finite, 99)) if finite.size else 1.0
+
+
+def imshow_values(ax, values: np.ndarray, vmin: float, vmax: float, cmap: str = "turbo",
+                  zero_invalid: bool = True):
+    """Draw (H, W) values on ``ax`` with ``cmap`` over ``[vmin, vmax]``, invalid pixels grey; returns the
+    ``AxesImage`` for ``fig.colorbar(image, ax=..., label="depth (m)")``."""
+    import matplotlib
+
+    colormap = matplotlib.colormaps[cmap].with_extremes(bad=INVALID_GREY)
+    return ax.imshow(_masked(values, zero_invalid), cmap=colormap, vmin=vmin, vmax=vmax, interpolation="nearest")
+
+
 def depth_panels(panels: Sequence[tuple[str, np.ndarray]], vmin: float | None = None, vmax: float | None = None,
-                 ncols: int | None = None, panel_width: float = 3.0) -> Figure:
-    """A row (or grid) of titled panels. Each panel is (H, W, 3) uint8/float RGB or (H, W) depth."""
-    depths = [p for _, p in panels if np.asarray(p).ndim == 2]
-    if depths and (vmin is None or vmax is None):
-        vmin, vmax = depth_range(*depths)
+                 ncols: int | None = None, panel_width: float = 3.0, label: str = "depth (m)",
+                 cmap: str = "turbo", zero_invalid: bool = True) -> Figure:
+    """A row (or grid) of titled panels with one shared colour range and one colorbar.
+
+    Each panel is (H, W, 3) uint8/float RGB (drawn as is) or (H, W) values (depth in metres, or an error map):
+    every (H, W) panel is drawn with ``cmap`` on the same ``[vmin, vmax]`` (default: :func:`depth_range`
+    over them) and one colorbar labelled ``label`` sits to the right of the figure. Invalid pixels are
+    grey: non-finite values and, with ``zero_invalid`` (depth, where 0 means "no measurement"), values
+    <= 0. For error maps use :func:`error_panels`.
+    """
+    values = [np.asarray(p) for _, p in panels if np.asarray(p).ndim == 2]
+    if values and (vmin is None or vmax is None):
+        lo, hi = _auto_range(values, zero_invalid)
+        vmin, vmax = lo if vmin is None else vmin, hi if vmax is None else vmax
     n = len(panels)
     ncols = ncols or n
     nrows = int(np.ceil(n / ncols))
     h, w = np.asarray(panels[0][1]).shape[:2]
-    fig = Figure(figsize=(panel_width * ncols, panel_width * ncols * h / w / ncols * nrows + 0.4 * nrows))
+    extra = 0.9 if values else 0.0  # room for the colorbar
+    fig = Figure(figsize=(panel_width * ncols + extra, panel_width * h / w * nrows + 0.45 * nrows),
+                 layout="constrained")
+    axes, image = [], None
     for i, (title, img) in enumerate(panels):
         ax = fig.add_subplot(nrows, ncols, i + 1)
         img = np.asarray(img)
-        ax.imshow(colorize_depth(img, vmin, vmax) if img.ndim == 2 else img, interpolation="nearest")
+        if img.ndim == 2:
+            image = imshow_values(ax, img, vmin, vmax, cmap, zero_invalid)
+        else:
+            ax.imshow(img, interpolation="nearest")
         ax.set_title(title, fontsize=9)
-        ax.axis("off")
-    fig.tight_layout()
+        ax.set_xticks([]), ax.set_yticks([])
+        for spine in ax.spines.values():
+            spine.set_visible(False)
+        axes.append(ax)
+    if image is not None:
+        fig.colorbar(image, ax=axes, label=label, shrink=0.9, fraction=0.04, pad=0.01)
     return fig
+
+
+def error_panels(panels: Sequence[tuple[str, np.ndarray]], vmax: float | None = None, ncols: int | None = None,
+                 panel_width: float = 3.0, label: str = "|error| (m)", cmap: str = "magma") -> Figure:
+    """Error maps (H, W) (NaN where there is no ground truth) on one range ``[0, vmax]`` with one colorbar.
+
+    ``vmax`` defaults to the 99th percentile over all panels, so a reader compares methods by colour.
+    """
+    return depth_panels(panels, vmin=0.0, vmax=vmax, ncols=ncols, panel_width=panel_width, label=label, cmap=cmap,
+                        zero_invalid=False)
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:

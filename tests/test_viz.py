@@ -75,10 +75,33 @@ def test_depth_panels_returns_a_figure():
     rgb = np.zeros((8, 20, 3), np.uint8)
     fig = viz.depth_panels([("rgb", rgb), ("sparse", _depth()), ("gt", _depth())])
     assert isinstance(fig, Figure)
-    assert [ax.get_title() for ax in fig.axes] == ["rgb", "sparse", "gt"]
+    assert [ax.get_title() for ax in fig.axes[:3]] == ["rgb", "sparse", "gt"]
+    assert fig.axes[3].get_ylabel() == "depth (m)", "one colorbar in metres after the panels"
     grid = viz.depth_panels([(str(i), _depth()) for i in range(4)], ncols=2)
-    assert len(grid.axes) == 4
+    assert len(grid.axes) == 5
     assert grid.axes[2].get_subplotspec().rowspan.start == 1
+    assert len(viz.depth_panels([("rgb", rgb)]).axes) == 1, "no colorbar without a depth panel"
+
+
+def test_depth_panels_share_one_range_and_grey_out_invalid_pixels():
+    a, b = _depth(), _depth() * 3
+    fig = viz.depth_panels([("a", a), ("b", b)])
+    images = [ax.images[0] for ax in fig.axes[:2]]
+    assert images[0].get_clim() == images[1].get_clim() == pytest.approx(viz.depth_range(a, b))
+    assert images[0].get_array().mask[a <= 0].all() and not images[0].get_array().mask[a > 0].any()
+    fixed = viz.depth_panels([("a", a)], vmin=0.5, vmax=4.0)
+    assert fixed.axes[0].images[0].get_clim() == (0.5, 4.0)
+
+
+def test_error_panels_start_at_zero_keep_zero_errors_and_mask_nan():
+    e = np.array([[0.0, 1.0, np.nan], [2.0, 0.5, 4.0]])
+    fig = viz.error_panels([("e", e), ("2e", 2 * e)], vmax=3.0)
+    im = fig.axes[0].images[0]
+    assert im.get_clim() == (0.0, 3.0)
+    assert im.get_array().mask.tolist() == [[False, False, True], [False, False, False]], "0 error is valid"
+    assert fig.axes[-1].get_ylabel() == "|error| (m)"
+    auto = viz.error_panels([("e", e)]).axes[0].images[0].get_clim()
+    assert auto[0] == 0.0 and auto[1] == pytest.approx(np.nanpercentile(e, 99))
 
 
 def test_save_figure_writes_a_png_atomically(tmp_path):
