@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test test-lib test-notebooks lab notebooks clean
+.PHONY: setup demo test test-lib test-notebooks lab notebooks pretrained clean
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ setup: $(STAMP)
 ## The main job on the embedded synthetic default: writes figures and metrics under runs/demo/.
 demo: setup
 	$(BIN)/python -m selfdeco_lite demo --out runs/demo
+
+## The shipped synthetic-rooms model (selfdeco_lite/weights/): about 20 CPU minutes; rewrites its model card.
+pretrained: setup
+	$(BIN)/python -m selfdeco_lite pretrained
 
 ## Unit tests, then every notebook under nbval (stored outputs compared).
 test: setup test-lib test-notebooks

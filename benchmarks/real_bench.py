@@ -21,12 +21,11 @@ import json
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from selfdeco_lite import evaluate, io, train
-from selfdeco_lite.metrics import aggregate_metrics, depth_metrics
+from selfdeco_lite.metrics import aggregate_metrics, depth_metrics, far_from_points
 
 RUNS: dict[str, dict] = {
     "recipe": {},
@@ -44,11 +43,6 @@ RUNS: dict[str, dict] = {
 """Run name -> :class:`selfdeco_lite.train.TrainConfig` overrides on top of the CPU recipe."""
 
 
-def far_mask(sparse: np.ndarray, radius: float) -> np.ndarray:
-    """(H, W) bool: pixels farther than ``radius`` px (Euclidean) from every measured pixel."""
-    return cv2.distanceTransform((sparse <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > radius
-
-
 def score(predictor, val: Path, radius: float) -> dict:
     """Mean metrics over every validation frame, and RMSE on the pixels far from the sparse points."""
     per_image, far = [], []
@@ -58,7 +52,7 @@ def score(predictor, val: Path, radius: float) -> dict:
             f = seq.frame(i)
             pred = evaluate.predict(predictor, f.rgb, f.sparse, seq.K)
             per_image.append(depth_metrics(pred, f.gt))
-            gt_far = np.where(far_mask(f.sparse, radius), f.gt, 0)
+            gt_far = np.where(far_from_points(f.sparse, radius), f.gt, 0)
             if (gt_far > 0).any():
                 far.append(depth_metrics(pred, gt_far))
     mean = aggregate_metrics(per_image)

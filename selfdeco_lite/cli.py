@@ -251,10 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .evaluate import add_cli as add_evaluate
     from .pose import add_cli as add_poses
+    from .pretrained import add_cli as add_pretrained
 
     add_poses(sub)
     _add_train(sub)
     add_evaluate(sub)
+    add_pretrained(sub)
     return p
 
 

@@ -27,7 +27,7 @@ from typing import Iterable, Mapping
 import numpy as np
 import torch
 
-__all__ = ["METRIC_KEYS", "UNITS", "UNIT_ALIASES", "valid_mask", "depth_metrics", "aggregate_metrics", "to_units",
+__all__ = ["METRIC_KEYS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "depth_metrics", "aggregate_metrics", "to_units",
            "unit_labels"]
 
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae", "abs_rel", "delta1", "delta2", "delta3")
@@ -95,6 +95,20 @@ def valid_mask(gt, min_depth: float | None = None, max_depth: float | None = Non
     if max_depth is not None:
         m &= g <= max_depth
     return m
+
+
+def far_from_points(sparse, radius: float = 5.0) -> np.ndarray:
+    """(H, W) bool: pixels farther than ``radius`` px (Euclidean, pixel centres) from every measured pixel
+    (``sparse > 0``) -- where a completion must interpolate or extrapolate, and where blob or lattice
+    artefacts around the input points would show. ``gt`` masked with it gives the "far-pixel" metrics."""
+    import cv2
+
+    s = _as_numpy(sparse, "sparse")
+    if s.ndim != 2:
+        raise ValueError(f"sparse: expected (H, W), got {s.shape}")
+    if not (s > 0).any():
+        return np.ones(s.shape, bool)
+    return cv2.distanceTransform((s <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > radius
 
 
 def depth_metrics(pred, gt, min_depth: float | None = None, max_depth: float | None = None) -> dict[str, float]:
