@@ -144,7 +144,9 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
 
 
 def training_curves(log_csv: str | Path, val_csv: str | Path | None = None) -> Figure:
-    """Loss parts against step (left) and validation RMSE / MAE against step (right, if logged)."""
+    """One panel per logged loss term against step (each on its own scale: the sparse-depth term is a sum
+    over the measured pixels, orders of magnitude above the photometric mean), and a validation RMSE / MAE
+    panel (metres) only when ``val_csv`` holds rows."""
     import csv
 
     def read(path):
@@ -154,16 +156,18 @@ def training_curves(log_csv: str | Path, val_csv: str | Path | None = None) -> F
 
     log = read(log_csv)
     val = read(val_csv) if val_csv is not None and Path(val_csv).exists() else {}
-    fig = Figure(figsize=(10, 3.5))
-    ax = fig.add_subplot(1, 2, 1)
-    for key in ("loss", "photo", "depth", "smooth", "supervised_l1"):
-        if key in log:
-            ax.plot(log["step"], log[key], label=key)
-    ax.set_xlabel("step"), ax.set_yscale("log"), ax.legend(fontsize=8), ax.set_title("training loss")
-    ax = fig.add_subplot(1, 2, 2)
-    for key in ("rmse", "mae"):
-        if key in val:
-            ax.plot(val["step"], val[key], "o-", label=f"val {key} (m)")
-    ax.set_xlabel("step"), ax.set_title("validation"), ax.legend(fontsize=8) if val else None
-    fig.tight_layout()
+    terms = [(k, t) for k, t in (("loss", "total loss"), ("photo", "photometric"), ("depth", "sparse depth (sum)"),
+                                 ("smooth", "smoothness"), ("supervised_l1", "supervised L1 (m)")) if k in log]
+    n = len(terms) + bool(val)
+    fig = Figure(figsize=(2.6 * max(n, 1), 2.6), layout="constrained")
+    for i, (key, title) in enumerate(terms):
+        ax = fig.add_subplot(1, n, i + 1)
+        ax.plot(log["step"], log[key], lw=1)
+        ax.set_title(title, fontsize=9), ax.set_xlabel("step", fontsize=8), ax.tick_params(labelsize=7)
+    if val:
+        ax = fig.add_subplot(1, n, n)
+        for key in ("rmse", "mae"):
+            if key in val:
+                ax.plot(val["step"], val[key], "o-", label=key)
+        ax.set_title("validation (m)", fontsize=9), ax.set_xlabel("step", fontsize=8), ax.legend(fontsize=7)
     return fig

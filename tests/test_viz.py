@@ -111,3 +111,14 @@ def test_save_figure_writes_a_png_atomically(tmp_path):
     img = cv2.imread(str(path))
     assert img is not None and img.shape[2] == 3
     assert sorted(p.name for p in path.parent.iterdir()) == ["d.png"]
+
+
+def test_training_curves_one_panel_per_logged_term_and_validation_only_when_logged(tmp_path):
+    log = tmp_path / "log.csv"
+    log.write_text("step,loss,photo,depth,smooth\n10,1.0,0.1,900.0,0.05\n20,0.9,0.09,800.0,0.04\n")
+    fig = viz.training_curves(log, tmp_path / "missing.csv")
+    assert [ax.get_title() for ax in fig.axes] == ["total loss", "photometric", "sparse depth (sum)", "smoothness"]
+    val = tmp_path / "val.csv"
+    val.write_text("step,rmse,mae\n10,1.2,0.8\n")
+    with_val = viz.training_curves(log, val)
+    assert with_val.axes[-1].get_title() == "validation (m)" and len(with_val.axes) == 5

@@ -1,0 +1,64 @@
+"""The shipped synthetic-rooms model: checksum, loading, and its recorded metrics reproduced."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from selfdeco_lite import evaluate, pretrained, synthetic, train
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pretrained_data")
+    synthetic.write_synthetic_dataset(root, 1, frames=4, width=64, height=48)
+    return root
+
+
+def test_shipped_weights_match_the_model_card_and_are_small():
+    card = pretrained.card()
+    assert pretrained.verify() == card["sha256"]
+    assert pretrained.path().stat().st_size == card["bytes"] <= 4_000_000, "at most 4 MB in the repository"
+    ckpt = train.load_checkpoint(pretrained.path())
+    assert ckpt["dtype"] == "float16" and "optimizer" not in ckpt
+    assert all(v.dtype == torch.float16 for v in ckpt["model"].values() if v.is_floating_point())
+    assert json.loads(ckpt["config"])["recipe"] == "cpu" and card["steps"] == pretrained.RECIPE["steps"]
+    assert (pretrained.ROOT / "MODEL_CARD.md").read_text().count(card["sha256"]) == 1
+
+
+def test_shipped_model_reproduces_its_recorded_metrics_and_beats_the_nearest_fill(tmp_path):
+    card = pretrained.card()
+    pretrained.evaluation_rooms(tmp_path)
+    got = pretrained.evaluate_rooms({"pretrained (float16)": pretrained.load(),
+                                     "nearest fill": evaluate.make_predictor(baseline="nn")}, tmp_path)
+    for name, metrics in got.items():
+        for key in ("rmse", "mae", "delta1", "rmse_far"):
+            assert metrics[key] == pytest.approx(card["metrics"][name][key], rel=1e-3, abs=1e-4), (name, key)
+    assert got["pretrained (float16)"]["rmse"] < got["nearest fill"]["rmse"]
+    assert got["pretrained (float16)"]["rmse_far"] < got["nearest fill"]["rmse_far"], "no blobs far from the points"
+
+
+def test_a_modified_weights_file_fails_the_checksum(tmp_path, monkeypatch):
+    bad = tmp_path / "synthetic_rooms.pt"
+    bad.write_bytes(pretrained.path().read_bytes()[:-1] + b"\0")
+    monkeypatch.setattr(pretrained, "WEIGHTS", bad)
+    with pytest.raises(ValueError, match="sha256"):
+        pretrained.verify()
+    monkeypatch.setattr(pretrained, "WEIGHTS", tmp_path / "missing.pt")
+    with pytest.raises(FileNotFoundError, match="make pretrained"):
+        pretrained.path()
+
+
+def test_export_halves_the_weights_and_loads_like_a_trainer_checkpoint(tmp_path, data_root):
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+                            pose="gt", batch_size=2, steps=1, progress=False)
+    train.Trainer(cfg).fit()
+    out = pretrained.export(tmp_path / "run" / "checkpoint.pt", tmp_path / "w.pt")
+    full, half = train.load_model(tmp_path / "run" / "checkpoint.pt"), train.load_model(out)
+    rgb, sparse = torch.rand(1, 3, 48, 64), torch.zeros(1, 1, 48, 64)
+    sparse[..., ::6, ::5] = 2.0
+    with torch.no_grad():
+        a, b = full(rgb, sparse)["depth"], half(rgb, sparse)["depth"]
+    assert out.stat().st_size < 0.6 * (tmp_path / "run" / "checkpoint.pt").stat().st_size
+    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=2e-2)
