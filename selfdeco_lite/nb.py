@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import os
 import random
+import tempfile
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
 
-__all__ = ["setup", "seed_everything"]
+__all__ = ["setup", "seed_everything", "LIVE", "course_dir", "live_data", "live_config", "live_run"]
 
 
 def seed_everything(seed: int) -> None:
@@ -54,3 +56,70 @@ def setup(seed: int = 0, threads: int = 1, figsize: tuple[float, float] = (8.0, 
     except ImportError:  # pragma: no cover - plain Python
         pass
     warnings.filterwarnings("ignore", category=UserWarning, module="matplotlib")
+
+
+# ----------------------------------------------------------------------------- the course's live run
+# Notebook 07 trains this run and notebook 08 evaluates it: both get it from here, so they agree, and 08
+# works on its own (it trains the run itself, identically, when 07 has not left it behind).
+
+LIVE: dict = {"width": 96, "height": 72, "train_sequences": 2, "train_seed": 700, "frames": 12,
+              "val_seed": 800, "val_frames": 8, "steps": 120}
+"""The live run's data (tiny synthetic rooms) and length."""
+
+
+def course_dir() -> Path:
+    """Where the course's shared files go: ``$SELFDECO_COURSE_DIR`` or ``<tmp>/selfdeco_course``."""
+    return Path(os.environ.get("SELFDECO_COURSE_DIR") or Path(tempfile.gettempdir()) / "selfdeco_course")
+
+
+def live_data(root: str | Path | None = None, progress: bool = False) -> Path:
+    """The live run's rooms under ``root`` (default :func:`course_dir`): ``train/`` (2 sequences with a PnP
+    pose cache, XFeat) and ``val/`` (1 held-out sequence with ``gt/``). Written once, reused after.
+    Returns ``root``."""
+    from . import pose, synthetic
+
+    root = Path(root) if root is not None else course_dir()
+    L = LIVE
+    if not (root / "train" / ".complete").is_file():
+        synthetic.write_synthetic_dataset(root / "train", L["train_sequences"], seed=L["train_seed"],
+                                          frames=L["frames"], width=L["width"], height=L["height"])
+        synthetic.write_synthetic(root / "val" / "seq_000", seed=L["val_seed"], frames=L["val_frames"],
+                                  width=L["width"], height=L["height"])
+        pose.precompute_poses(root / "train", progress=progress)
+        (root / "train" / ".complete").write_text("written by selfdeco_lite.nb.live_data\n")
+    return root
+
+
+def live_config(root: str | Path | None = None, name: str = "live", **overrides):
+    """The live run's :class:`selfdeco_lite.train.TrainConfig`: the CPU recipe on :func:`live_data` with PnP
+    poses, augmentation on, ``LIVE["steps"]`` steps, run folder ``root/runs/<name>``; ``overrides`` on top
+    (e.g. ``lambda_p=0`` for the ablation without the photometric term)."""
+    from .train import load_config
+
+    root = Path(root) if root is not None else course_dir()
+    values = {"size": None, "batch_size": 4, "pose": "pnp", "augment": True, "progress": False,
+              "steps": LIVE["steps"], "checkpoint_every": 10**6, **overrides}
+    return load_config(None, recipe="cpu", data=str(root / "train"), out=str(root / "runs" / name), **values)
+
+
+def live_run(root: str | Path | None = None, name: str = "live", **overrides) -> Path:
+    """The live run's checkpoint: reused when ``root/runs/<name>`` holds a finished run of the same config,
+    else trained now (deterministic: the same weights as notebook 07's). Returns the checkpoint path."""
+    import dataclasses
+    import json
+
+    from .train import Trainer, load_checkpoint
+
+    root = live_data(root)
+    cfg = live_config(root, name, **overrides)
+    ckpt = Path(cfg.out) / "checkpoint.pt"
+    if ckpt.is_file():
+        saved = load_checkpoint(ckpt)
+        if saved["step"] == cfg.steps and json.loads(saved["config"]) == json.loads(
+                json.dumps(dataclasses.asdict(cfg))):
+            return ckpt
+    import shutil
+
+    shutil.rmtree(cfg.out, ignore_errors=True)
+    Trainer(cfg).fit()
+    return ckpt
