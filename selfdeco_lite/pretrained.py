@@ -152,9 +152,9 @@ def _card_markdown(c: dict) -> str:
         "linear-fill prior) trained **self-supervised** (photometric + sparse-depth + smoothness losses, XFeat +",
         "PnP-RANSAC poses, no ground truth) on the project's synthetic rooms. It is a teaching artefact: it has",
         "seen only synthetic rooms with a simulated 16-beam LiDAR, not real sensors.", "",
-        f"- Built by: `{c['command']}` (commit `{c['commit']}`), {c['train_seconds'] / 60:.1f} CPU minutes "
-        f"({c['threads']} threads) for {c['steps']} steps at {r['width']}x{r['height']}, batch "
-        f"{c['config']['batch_size']}.",
+        f"- Built by: `{c['command']}` (commit `{c['commit']}`), {c['train_seconds'] / 60:.1f} minutes of training "
+        f"({c['threads']} thread{'s' if c['threads'] > 1 else ''}) for {c['steps']} steps at {r['width']}x{r['height']}, "
+        f"batch {c['config']['batch_size']}." + (f" {c['note']}" if c.get("note") else ""),
         f"- Training data: `synthetic.write_synthetic_dataset(..., {r['train']['sequences']}, seed="
         f"{r['train']['seed']}, frames={r['train']['frames']}, width={r['width']}, height={r['height']})`; "
         f"PnP poses: {c['poses_ok']} of {c['poses_total']} pairs ok.",
@@ -167,6 +167,16 @@ def _card_markdown(c: dict) -> str:
         markdown_table(rows), "",
         "Reproduce: `make pretrained` (rewrites this card and the weights); `tests/test_pretrained.py` checks the",
         "checksum and that the shipped weights reproduce these metrics.", ""])
+
+
+def rewrite_card(note: str | None = None, **fields) -> dict:
+    """Update the card's fields (e.g. a ``note`` on how the build ran) and rewrite both card files."""
+    c = {**card(), **fields, **({"note": note} if note else {})}
+    with io.atomic_write(CARD) as tmp:
+        tmp.write_text(json.dumps(c, indent=1) + "\n")
+    with io.atomic_write(ROOT / "MODEL_CARD.md") as tmp:
+        tmp.write_text(_card_markdown(c))
+    return c
 
 
 def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), steps: int | None = None,
@@ -231,6 +241,9 @@ def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def _cli(args: argparse.Namespace) -> int:
-    c = build(args.out, args.work, args.steps, args.threads, progress=not args.quiet)
+    import sys
+
+    command = "python -m selfdeco_lite " + " ".join(sys.argv[1:]) if sys.argv[1:] else "make pretrained"
+    c = build(args.out, args.work, args.steps, args.threads, progress=not args.quiet, command=command)
     print(_card_markdown(c))
     return 0

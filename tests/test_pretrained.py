@@ -41,7 +41,9 @@ def test_shipped_model_reproduces_its_recorded_metrics_and_beats_the_nearest_fil
 
 def test_a_modified_weights_file_fails_the_checksum(tmp_path, monkeypatch):
     bad = tmp_path / "synthetic_rooms.pt"
-    bad.write_bytes(pretrained.path().read_bytes()[:-1] + b"\0")
+    data = bytearray(pretrained.path().read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte
+    bad.write_bytes(bytes(data))
     monkeypatch.setattr(pretrained, "WEIGHTS", bad)
     with pytest.raises(ValueError, match="sha256"):
         pretrained.verify()
