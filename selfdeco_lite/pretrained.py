@@ -3,7 +3,7 @@
 ``make pretrained`` (``python -m selfdeco_lite pretrained``) synthesises training and evaluation rooms
 with fixed seeds (:data:`RECIPE`), caches XFeat + PnP-RANSAC poses on the training rooms, trains the CPU
 recipe self-supervised (PnP poses, no ground truth) for a fixed number of steps, and exports the network
-in float16 (:data:`WEIGHTS`, about 2.4 MB) with a model card beside it (``MODEL_CARD.md`` and
+in float16 (:data:`WEIGHTS`, about 2.5 MB) with a model card beside it (``MODEL_CARD.md`` and
 ``synthetic_rooms.json``: the exact command, commit, seeds, training time, sha256 and the metrics it
 reaches on its evaluation rooms next to the nearest and linear fills). ``tests/test_pretrained.py``
 checks the checksum and that the shipped weights reproduce the recorded metrics.
@@ -37,13 +37,13 @@ CARD = ROOT / "synthetic_rooms.json"
 """Its machine-readable card: recipe, command, commit, seeds, time, sha256, metrics."""
 
 RECIPE: dict = {
-    "width": 128, "height": 96,
-    "train": {"sequences": 12, "frames": 16, "seed": 100},
+    "width": 96, "height": 72,  # the course's size (notebooks 07 and 08: selfdeco_lite.nb.LIVE)
+    "train": {"sequences": 16, "frames": 16, "seed": 100},
     "eval": {"sequences": 3, "frames": 12, "seed": 900},
-    "steps": 2400,
+    "steps": 3000,
     "seed": 0,
-    # on top of train.CPU_RECIPE: a slower learning-rate decay for a 2400-step run (400 suits 200-1500 steps)
-    "overrides": {"lr_halve_every": 800},
+    # on top of train.CPU_RECIPE: a slower learning-rate decay for a 3000-step run (400 suits 200-1500 steps)
+    "overrides": {"lr_halve_every": 1000},
     "far_radius": 5.0,
 }
 """Everything that defines the shipped model: image size, data seeds, steps, overrides of the CPU recipe."""
