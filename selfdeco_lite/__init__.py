@@ -4,12 +4,13 @@ Modules mirror the notebooks: ``geometry`` (01), ``synthetic`` and ``io`` (data)
 ``nb`` (notebook set-up), ``keypoints`` and ``pose`` (02), ``warp`` (03), ``losses`` (04),
 ``sparse_conv`` (05), ``pac`` and ``model`` (06), ``data`` and ``train`` (07),
 ``metrics``, ``baselines``, ``evaluate``, ``real_data`` (08; ``download`` for the data scripts); ``sample_data``:
-a 36-frame real indoor sequence shipped with the package. ``import selfdeco_lite as sd`` then ``sd.geometry.project(...)``.
+a 36-frame real indoor sequence shipped with the package; ``pretrained``: the shipped
+synthetic-rooms model (07, 08). ``import selfdeco_lite as sd`` then ``sd.geometry.project(...)``.
 """
 
-from . import (baselines, data, evaluate, geometry, io, keypoints, losses, metrics, model, nb, pac, pose, real_data,
+from . import (baselines, data, evaluate, geometry, io, keypoints, losses, metrics, model, nb, pac, pose, pretrained, real_data,
                sample_data, sparse_conv, synthetic, train, viz, warp)
 
 __version__ = "0.1.0"
 __all__ = ["baselines", "data", "evaluate", "geometry", "io", "keypoints", "losses", "metrics", "model", "nb", "pac",
-           "pose", "real_data", "sample_data", "sparse_conv", "synthetic", "train", "viz", "warp", "__version__"]
+           "pose", "pretrained", "real_data", "sample_data", "sparse_conv", "synthetic", "train", "viz", "warp", "__version__"]

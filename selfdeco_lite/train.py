@@ -605,7 +605,7 @@ class ModelPredictor:
     close to the camera, the synthetic rooms' 2.5 %-17 %).
     """
 
-    DENSITY_TOLERANCE = 2.0
+    DENSITY_TOLERANCE = 3.0
 
     def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
         self.checkpoint = str(checkpoint)

@@ -373,8 +373,8 @@ def test_predictor_density_check_uses_the_training_range_and_reads_old_checkpoin
         warnings.simplefilter("error")
         pred._check_density(sparse)
     sparse[:] = 0
-    sparse.flat[::100] = 1.0  # 1 %: below 2.5 % / 2
-    with pytest.warns(UserWarning, match="outside 2x"):
+    sparse.flat[::200] = 1.0  # 0.5 %: below 2.5 % / 3
+    with pytest.warns(UserWarning, match="outside 3x"):
         pred._check_density(sparse)
     assert train.ModelPredictor.density_range(0.1) == pytest.approx((0.1 / 1.5, 0.15))
     assert train.ModelPredictor.density_range([0.02, 0.2]) == (0.02, 0.2)
