@@ -1,6 +1,6 @@
 """The SelfDeco depth-completion network and its ablation variants (Choi et al. 2021, Sec. III-B).
 
-Three parts (paper Fig. 2):
+Three parts (paper Fig. 4):
 
 * **RGB encoder** -- a ResNet-18/34 written here, whose ``state_dict`` keys and shapes are exactly
   torchvision's (``conv1``, ``bn1``, ``layer1.0.conv1``, ..., without ``fc``), so ImageNet weights a
@@ -8,11 +8,13 @@ Three parts (paper Fig. 2):
   (nothing is downloaded). Features at 1/2 (``relu(bn1(conv1))``), 1/4, 1/8, 1/16 and 1/32.
 * **Depth encoder** -- a deep stack of sparse-convolution blocks (``sparse_conv``, no mask
   normalisation) on the sparse depth and its mask, with features at the same five scales.
-* **Fusion + decoder** -- at every scale the depth features are (optionally) filtered by a
-  pixel-adaptive convolution guided by image features (``pac``; a small guidance branch maps the RGB
-  features to 16 channels, as in pacnet's joint upsampling), then concatenated with the RGB features
-  and used as skip connections by a decoder in the style of Ma et al. 2019 (transposed convolutions,
-  BN, LeakyReLU(0.2), concatenation). Heads at 1, 1/2, 1/4 and 1/8 predict inverse depth through a
+* **Fusion + decoder** -- after every stage of the depth encoder, a pixel-adaptive convolution guided
+  by the same-scale image features filters the depth features (``pac``; a small guidance branch maps the
+  RGB features to 16 channels, as in pacnet's joint upsampling), and the next stage reads the filtered
+  features, as the paper places the PACs in the depth encoder (``pac_in_encoder=True``; ``False`` filters
+  only the skips). The filtered depth features, concatenated with the RGB features, are the skip
+  connections of a decoder in the style of Ma et al. 2019 (transposed convolutions, BN, LeakyReLU(0.2),
+  concatenation). Heads at 1, 1/2, 1/4 and 1/8 predict inverse depth through a
   sigmoid mapped to ``[1/max_depth, 1/min_depth]``.
 
 Beyond the paper (documented in ``docs/paper_vs_implementation.md``): a full-resolution decoder skip

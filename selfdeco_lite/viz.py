@@ -85,7 +85,7 @@ def imshow_values(ax, values: np.ndarray, vmin: float, vmax: float, cmap: str = 
 
 def depth_panels(panels: Sequence[tuple[str, np.ndarray]], vmin: float | None = None, vmax: float | None = None,
                  ncols: int | None = None, panel_width: float = 3.0, label: str = "depth (m)",
-                 cmap: str = "turbo", zero_invalid: bool = True) -> Figure:
+                 cmap: str = "turbo", zero_invalid: bool = True, colorbar: bool | None = None) -> Figure:
     """A row (or grid) of titled panels with one shared colour range and one colorbar.
 
     Each panel is (H, W, 3) uint8/float RGB (drawn as is) or (H, W) values (depth in metres, or an error map):
@@ -93,6 +93,10 @@ def depth_panels(panels: Sequence[tuple[str, np.ndarray]], vmin: float | None = 
     over them) and one colorbar labelled ``label`` sits to the right of the figure. Invalid pixels are
     grey: non-finite values and, with ``zero_invalid`` (depth, where 0 means "no measurement"), values
     <= 0. For error maps use :func:`error_panels`.
+
+    RGB panels that show depth (:func:`overlay_sparse`) must be coloured on the same range: pass the
+    figure's ``vmin, vmax`` to both. ``colorbar`` (default: when there is an (H, W) panel, or when
+    ``vmin`` and ``vmax`` are given) draws the colorbar even for a figure of overlays only.
     """
     values = [np.asarray(p) for _, p in panels if np.asarray(p).ndim == 2]
     if values and (vmin is None or vmax is None):
@@ -102,7 +106,7 @@ def depth_panels(panels: Sequence[tuple[str, np.ndarray]], vmin: float | None = 
     ncols = ncols or n
     nrows = int(np.ceil(n / ncols))
     h, w = np.asarray(panels[0][1]).shape[:2]
-    extra = 0.9 if values else 0.0  # room for the colorbar
+    extra = 0.9 if values or (vmin is not None and vmax is not None) else 0.0  # room for the colorbar
     fig = Figure(figsize=(panel_width * ncols + extra, panel_width * h / w * nrows + 0.45 * nrows),
                  layout="constrained")
     axes, image = [], None
@@ -118,7 +122,15 @@ def depth_panels(panels: Sequence[tuple[str, np.ndarray]], vmin: float | None = 
         for spine in ax.spines.values():
             spine.set_visible(False)
         axes.append(ax)
-    if image is not None:
+    if colorbar is None:
+        colorbar = image is not None or (vmin is not None and vmax is not None)
+    if colorbar:
+        if image is None:  # overlays only: a colorbar for the range they were drawn with
+            import matplotlib
+
+            if vmin is None or vmax is None:
+                raise ValueError("colorbar: a figure without (H, W) panels needs vmin and vmax for its colorbar")
+            image = matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(vmin, vmax), cmap)
         fig.colorbar(image, ax=axes, label=label, shrink=0.9, fraction=0.04, pad=0.01)
     return fig
 

@@ -122,3 +122,14 @@ def test_training_curves_one_panel_per_logged_term_and_validation_only_when_logg
     val.write_text("step,rmse,mae\n10,1.2,0.8\n")
     with_val = viz.training_curves(log, val)
     assert with_val.axes[-1].get_title() == "validation (m)" and len(with_val.axes) == 5
+
+
+def test_depth_panels_of_overlays_only_get_a_colorbar_for_the_given_range():
+    rgb = np.zeros((8, 20, 3), np.uint8)
+    over = viz.overlay_sparse(rgb, _depth(), vmin=1.0, vmax=10.0)
+    fig = viz.depth_panels([("rgb", rgb), ("points", over)], vmin=1.0, vmax=10.0)
+    bar = fig.axes[-1]
+    assert bar.get_ylabel() == "depth (m)" and bar.get_ylim() == pytest.approx((1.0, 10.0))
+    assert len(viz.depth_panels([("rgb", rgb)], colorbar=False).axes) == 1
+    with pytest.raises(ValueError, match="vmin and vmax"):
+        viz.depth_panels([("rgb", rgb)], colorbar=True)
