@@ -4,6 +4,14 @@
     python benchmarks/pose_bench.py --sizes 320x240 --methods xfeat sift
     python benchmarks/pose_bench.py --r2d2-weights PATH/r2d2_WASF_N16.pt
     python benchmarks/pose_bench.py --quick                      # 1 sequence x 10 frames per size
+    python benchmarks/pose_bench.py --data runs/real/train/hololens --steps 1 3 5 --methods xfeat
+    python benchmarks/pose_bench.py --data DIR --step 3 --set pnp=epnp radius=none   # compare settings
+
+With ``--data DIR`` the pairs come from any sequence folder with ``poses.txt`` (real frames included):
+every frame ``t`` with source ``t + K`` for each ``--step K``; the table adds a failure-reason count
+(:data:`selfdeco_lite.pose.FAILURE_REASONS`), the median motion, ms per frame (one detection per
+frame, reused by its pairs) and ms per pair (matching + lifting + PnP, plus one detection: the cost
+of a new frame in a video). ``--set NAME=VALUE`` overrides :class:`~selfdeco_lite.pose.PoseOptions`.
 
 Renders ``--sequences`` synthetic sequence folders per image size into a temporary directory
 (``sd.synthetic.write_synthetic_dataset``), reads them back like user data, and estimates ``T_s_t``
@@ -29,6 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -39,29 +48,97 @@ from selfdeco_lite import pose as P
 DEFAULT_R2D2 = Path(__file__).resolve().parents[2] / "shared" / "weights" / "r2d2" / "r2d2_WASF_N16.pt"
 
 
-def bench_method(seqs: list[sd.io.Sequence], method: str, weights: Path | None) -> dict:
-    """Accuracy and timing of one method over every adjacent pair of ``seqs``."""
+def bench_method(seqs: list[sd.io.Sequence], method: str, weights: Path | None, offsets=(-1, 1),
+                 options: P.PoseOptions | None = None) -> dict:
+    """Accuracy and timing of one method over the pairs ``(t, t + offset)`` of ``seqs``.
+
+    Each frame is detected once (``options.max_keypoints`` and ``options.detector``) and its features
+    reused by every pair; ``det_ms`` is the median detection time per frame, ``match_ms`` the median
+    of matching + lifting + PnP per pair.
+    """
+    opt = P.PoseOptions.make(options)
     ests, gts, det_s, pair_s, n_kp = [], [], [], [], []
     for seq in seqs:
         frames = [seq.frame(i) for i in range(len(seq))]
         feats = []
         for f in frames:
             t0 = time.perf_counter()
-            feats.append(kp.detect_and_describe(f.rgb, method, weights=weights))
+            feats.append(kp.detect_and_describe(f.rgb, method, opt.max_keypoints, weights=weights, **opt.detector))
             det_s.append(time.perf_counter() - t0)
             n_kp.append(len(feats[-1]))
         for t in range(len(seq)):
-            for s in (t - 1, t + 1):
+            for s in (t + o for o in offsets):
                 if not 0 <= s < len(seq):
                     continue
                 t0 = time.perf_counter()
-                ests.append(P.estimate_pose_from_features(feats[t], feats[s], frames[t].sparse, seq.K))
+                ests.append(P.estimate_pose_from_features(feats[t], feats[s], frames[t].sparse, seq.K, opt))
                 pair_s.append(time.perf_counter() - t0)
                 gts.append(np.linalg.inv(seq.poses[s]) @ seq.poses[t])
     st = P.evaluate_poses(ests, np.stack(gts))
     det_ms = 1e3 * float(np.median(det_s))
-    return {"stats": st, "det_ms": det_ms, "pair_ms": 2 * det_ms + 1e3 * float(np.median(pair_s)),
-            "keypoints": float(np.mean(n_kp))}
+    match_ms = 1e3 * float(np.median(pair_s))
+    reasons = {r: sum(1 for e in ests if not e.ok and e.reason.startswith(r)) for r in P.FAILURE_REASONS}
+    motion = float(np.median([np.linalg.norm(g[:3, 3]) for g in gts]))
+    return {"stats": st, "det_ms": det_ms, "match_ms": match_ms, "pair_ms": 2 * det_ms + match_ms,
+            "keypoints": float(np.mean(n_kp)), "reasons": reasons, "motion_m": motion, "estimates": ests}
+
+
+def print_data_table(title: str, rows: dict[str, dict]) -> None:
+    """Table of a ``--data`` run: accuracy, error / motion, ms per frame and per pair, failure reasons."""
+    head = (f"{'run':16s} {'pairs':>5s} {'ok%':>6s} {'succ%':>6s} {'wrong':>5s} {'rot med':>8s} {'rot p90':>8s} "
+            f"{'tr med':>7s} {'tr p90':>7s} {'tr/mot%':>7s} {'motion':>7s} {'ms/frame':>8s} {'ms/pair':>8s}")
+    print(f"\n== {title}  (rotation in deg, translation and motion in cm; ms/pair = matching + PnP + one "
+          f"detection; {torch.get_num_threads()} torch threads, {cv2.getNumThreads()} OpenCV threads)")
+    print(head)
+    print("-" * len(head))
+    for name, r in rows.items():
+        s = r["stats"]
+        print(f"{name:16s} {s.n_pairs:5d} {100 * s.ok_rate:6.1f} {100 * s.success_rate:6.1f} {s.n_wrong_ok:5d} "
+              f"{s.rot_median_deg:8.3f} {s.rot_p90_deg:8.3f} {100 * s.trans_median_m:7.2f} {100 * s.trans_p90_m:7.2f} "
+              f"{s.trans_median_pct:7.1f} {100 * r['motion_m']:7.1f} {r['det_ms']:8.1f} "
+              f"{r['det_ms'] + r['match_ms']:8.1f}")
+    print("failure reasons (pairs): " + "; ".join(
+        f"{name}: " + ", ".join(f"{k} {v}" for k, v in r["reasons"].items() if v) if any(r["reasons"].values())
+        else f"{name}: none" for name, r in rows.items()))
+
+
+def _parse_set(items: list[str]) -> dict:
+    """``["pnp=magsac", "radius=none", "ratio=0.8", "mutual=true"]`` -> PoseOptions overrides."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--set: expected NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        low = v.lower()
+        if low in ("none", "null"):
+            out[k] = None
+        elif low in ("true", "false"):
+            out[k] = low == "true"
+        else:
+            try:
+                out[k] = int(v)
+            except ValueError:
+                try:
+                    out[k] = float(v)
+                except ValueError:
+                    out[k] = v
+    return out
+
+
+def bench_data(data: Path, steps: list[int], methods: list[str], weights: Path | None, overrides: dict) -> dict:
+    """``--data``: every sequence folder under ``data`` with poses, pairs ``(t, t + K)`` for each step."""
+    dirs = sd.io.find_sequences(data)
+    seqs = [sd.io.read_sequence(d) for d in dirs]
+    seqs = [s for s in seqs if s.poses is not None]
+    if not seqs:
+        raise SystemExit(f"--data: no sequence folder with poses.txt under {data}")
+    opt = P.PoseOptions.make(None, **overrides)
+    out = {}
+    for k in steps:
+        rows = {m: bench_method(seqs, m, weights if m == "r2d2" else None, (k,), opt) for m in methods}
+        print_data_table(f"{data} step {k} ({sum(len(s) for s in seqs)} frames)", rows)
+        out[k] = rows
+    return out
 
 
 def print_table(size: str, rows: dict[str, dict]) -> None:
@@ -86,13 +163,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--r2d2-weights", type=Path, default=DEFAULT_R2D2)
     ap.add_argument("--quick", action="store_true", help="1 sequence x 10 frames per size")
+    ap.add_argument("--data", type=Path, default=None, help="a sequence folder (or folder of them) with poses.txt")
+    ap.add_argument("--steps", "--step", type=int, nargs="+", default=[1, 3, 5], help="pair offsets with --data")
+    ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="PoseOptions overrides")
+    ap.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: unchanged)")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)
     if args.quick:
         args.sequences, args.frames = 1, 10
     methods = list(args.methods)
     if "r2d2" in methods and not args.r2d2_weights.is_file():
         print(f"r2d2 skipped: no weights at {args.r2d2_weights} (python data_scripts/download_r2d2.py)")
         methods.remove("r2d2")
+    if args.data is not None:
+        if args.methods == list(kp.METHODS):
+            methods = [m for m in methods if m != "r2d2"] or methods
+        bench_data(args.data, args.steps, methods, args.r2d2_weights, _parse_set(args.set))
+        return 0
     for size in args.sizes:
         w, h = (int(v) for v in size.lower().split("x"))
         with tempfile.TemporaryDirectory() as tmp:

@@ -284,13 +284,14 @@ def load_xfeat(weights: str | os.PathLike | None = None, device: str | torch.dev
 
 XFEAT_MIN_SIZE = 640
 """Images whose long side is below this many pixels (VGA, the size XFeat is made for) are enlarged by
-an integer factor for XFeat: x4 at 160x120, x2 at 320x240 (on the synthetic sequences this halves the
-median translation error at 320x240 and cuts it by a fifth at 160x120)."""
+an integer factor for XFeat, the nearest integer to ``640 / long side``: x4 at 160x120, x2 at 320x240 and
+at 270x180 (on the synthetic sequences this halves the median translation error at 320x240 and cuts it
+by a fifth at 160x120; on the real 270x180 HoloLens frames x2 is as accurate as x3 at half the time)."""
 
 
 def _xfeat_upscale(h: int, w: int, upscale: float | None) -> float:
     if upscale is None:
-        return float(max(1, int(np.ceil(XFEAT_MIN_SIZE / max(h, w)))))
+        return float(max(1, int(np.floor(XFEAT_MIN_SIZE / max(h, w) + 0.5))))
     if upscale <= 0:
         raise ValueError(f"upscale: expected a positive factor or None (automatic), got {upscale}")
     return float(upscale)
@@ -308,8 +309,8 @@ def _detect_xfeat(img: np.ndarray, max_keypoints: int, device="cpu", weights=Non
 
     * the image is padded (edge replication) to multiples of 32 instead of resized, so keypoints
       lie on the input's own pixel grid (maxima in the padding are dropped);
-    * ``upscale`` enlarges the image first (bilinear); ``None`` picks the smallest integer factor
-      that brings the long side to :data:`XFEAT_MIN_SIZE` (4 at 160x120, 2 at 320x240, 1 from 640x480
+    * ``upscale`` enlarges the image first (bilinear); ``None`` picks the integer factor nearest to
+      :data:`XFEAT_MIN_SIZE` / long side (4 at 160x120, 2 at 320x240 and 270x180, 1 from 640x480
       up), because the descriptors live on a 1/8-resolution grid;
     * ``subpixel`` refines each maximum by a parabola through the log-heatmap along ``u`` and ``v``.
 
@@ -536,8 +537,37 @@ def _knn(query: np.ndarray, train: np.ndarray, binary: bool, k: int, trees: int,
     return idx, dist
 
 
+def _knn_exact(query: np.ndarray, train: np.ndarray, binary: bool, k: int,
+               back: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Exact k nearest ``train`` rows of every ``query`` row by brute force: indices and distances like
+    :func:`_knn`, and with ``back`` the nearest ``query`` row of every ``train`` row (else ``None``).
+
+    Float descriptors: ``d^2 = |a|^2 + |b|^2 - 2 a.b`` from one torch matrix product and ``topk``
+    (a few ms for 1024 x 1024 XFeat descriptors, both directions from the same matrix); binary:
+    OpenCV's brute-force Hamming matcher.
+    """
+    n, m = len(query), len(train)
+    idx = np.full((n, k), -1, dtype=np.int64)
+    dist = np.full((n, k), np.inf, dtype=np.float64)
+    if n == 0 or m == 0:
+        return idx, dist, (np.full(m, -1, dtype=np.int64) if back else None)
+    kk = min(k, m)
+    if binary:
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        for i, ms in enumerate(bf.knnMatch(query, train, k=kk)):
+            for j, mt in enumerate(ms[:kk]):
+                idx[i, j], dist[i, j] = mt.trainIdx, mt.distance
+        rev = np.array([ms[0].trainIdx for ms in bf.knnMatch(train, query, k=1)], dtype=np.int64) if back else None
+        return idx, dist, rev
+    a, b = torch.from_numpy(np.ascontiguousarray(query, np.float32)), torch.from_numpy(np.ascontiguousarray(train, np.float32))
+    d2 = torch.addmm((a * a).sum(1, keepdim=True) + (b * b).sum(1)[None], a, b.T, beta=1.0, alpha=-2.0)
+    val, ind = torch.topk(d2, kk, dim=1, largest=False, sorted=True)
+    idx[:, :kk], dist[:, :kk] = ind.numpy(), val.clamp_min(0).sqrt().double().numpy()
+    return idx, dist, (d2.argmin(dim=0).numpy().astype(np.int64) if back else None)
+
+
 def match_features(f1: Features, f2: Features, ratio: float | None = DEFAULT_RATIO, mutual: bool = False,
-                   trees: int = 4, checks: int = 64) -> np.ndarray:
+                   trees: int = 4, checks: int = 64, exact: bool = False) -> np.ndarray:
     """Match two feature sets with FLANN and Lowe's ratio test and/or a mutual nearest-neighbour check.
 
     FLANN uses randomised KD-trees for float descriptors (L2) and multi-probe LSH for binary ones
@@ -553,6 +583,8 @@ def match_features(f1: Features, f2: Features, ratio: float | None = DEFAULT_RAT
         ratio: Lowe's ratio in (0, 1], default :data:`DEFAULT_RATIO` (0.8); ``None`` disables it.
         mutual: also require mutual nearest neighbours.
         trees, checks: FLANN KD-tree count and leaves visited per query (accuracy / speed).
+        exact: exact nearest neighbours by brute force instead of FLANN (:func:`_knn_exact`); for
+            a thousand XFeat descriptors per image it is faster than FLANN as well as exact.
 
     FLANN's random trees and hash tables draw from OpenCV's global RNG, which is reseeded here
     (``cv2.setRNGSeed(0)``), so the same inputs always give the same matches.
@@ -568,13 +600,18 @@ def match_features(f1: Features, f2: Features, ratio: float | None = DEFAULT_RAT
         raise ValueError("match_features: ratio=None and mutual=False keep every nearest neighbour; pick at least one test")
     if len(f1) == 0 or len(f2) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    idx, dist = _knn(f1.descriptors, f2.descriptors, f1.binary, 2, trees, checks)
+    back = None
+    if exact:
+        idx, dist, back = _knn_exact(f1.descriptors, f2.descriptors, f1.binary, 2, back=mutual)
+    else:
+        idx, dist = _knn(f1.descriptors, f2.descriptors, f1.binary, 2, trees, checks)
     keep = idx[:, 0] >= 0
     if ratio is not None:
         keep &= dist[:, 0] < ratio * dist[:, 1]  # a missing second neighbour has inf distance: kept
     if mutual:
-        back, _ = _knn(f2.descriptors, f1.descriptors, f1.binary, 1, trees, checks)
+        if back is None:
+            back = _knn(f2.descriptors, f1.descriptors, f1.binary, 1, trees, checks)[0][:, 0]
         j = np.where(idx[:, 0] >= 0, idx[:, 0], 0)
-        keep &= back[j, 0] == np.arange(len(f1))
+        keep &= back[j] == np.arange(len(f1))
     i = np.flatnonzero(keep)
     return np.stack([i, idx[i, 0]], axis=1).astype(np.int64)

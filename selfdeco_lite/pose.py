@@ -7,11 +7,13 @@ Perspective-n-Point with RANSAC. The result is metric (the LiDAR fixes the scale
 Pipeline of :func:`estimate_pose`:
 
 1. :func:`selfdeco_lite.keypoints.detect_and_describe` on both images, then
-   :func:`selfdeco_lite.keypoints.match_features` (FLANN + Lowe's ratio test).
+   :func:`selfdeco_lite.keypoints.match_features` (exact mutual nearest neighbours by default; FLANN and
+   Lowe's ratio test as options).
 2. :func:`lift_keypoints`: each matched target keypoint takes the depth of the nearest valid sparse
-   pixel within ``radius`` pixels (default: the long image side / 80) and becomes
+   pixel within ``radius`` pixels (default: the long image side / 45) and becomes
    ``X_t = z K^{-1} [u, v, 1]^T``.
-3. :func:`pose_from_correspondences`: ``cv2.solvePnPRansac`` (EPnP on minimal sets), then
+3. :func:`pose_from_correspondences`: ``cv2.solvePnPRansac`` (USAC with MAGSAC++ by default, or
+   classic RANSAC with EPnP / SQPnP hypotheses), then
    Levenberg-Marquardt refinement (``cv2.solvePnPRefineLM``) on the inliers, then sanity checks.
 
 Failures are explicit: :class:`PoseEstimate` has ``ok=False``, ``T_s_t=None`` and a ``reason``
@@ -46,6 +48,7 @@ from .io import atomic_write, find_sequences, read_sequence
 __all__ = [
     "FAILURE_REASONS",
     "RADIUS_DIVISOR",
+    "PNP_METHODS",
     "PoseOptions",
     "PoseEstimate",
     "lift_keypoints",
@@ -69,7 +72,10 @@ __all__ = [
 FAILURE_REASONS = ("too few matches", "too few 3-D points", "too few inliers", "degenerate")
 """Prefixes of :attr:`PoseEstimate.reason`; details (counts, values) follow a colon."""
 
-RADIUS_DIVISOR = 80.0
+PNP_METHODS = ("epnp", "sqpnp", "magsac")
+"""Robust PnP solvers of :attr:`PoseOptions.pnp`."""
+
+RADIUS_DIVISOR = 45.0
 """Default lifting radius = long image side / this (see :attr:`PoseOptions.radius`)."""
 
 CACHE_FORMAT = "selfdeco_lite.pose_cache"
@@ -85,20 +91,29 @@ class PoseOptions:
 
     Matching:
         max_keypoints: keypoints per image (best by score).
-        ratio: Lowe's ratio (0.8, Lowe 2004); ``None`` disables the test.
-        mutual: also require mutual nearest neighbours.
+        ratio: Lowe's ratio (e.g. 0.8, Lowe 2004); ``None`` (default) disables the test.
+        mutual: require mutual nearest neighbours (default; with ``ratio=None`` it keeps 1.5-2x more
+            true matches than the ratio test on the real HoloLens frames, and MAGSAC copes with the
+            extra outliers).
+        exact_matching: exact brute-force nearest neighbours instead of FLANN (default; for a
+            thousand XFeat descriptors it is also faster than FLANN).
         detector: extra method-specific options for :func:`~selfdeco_lite.keypoints.detect_and_describe`.
 
     Lifting to 3-D:
         radius: a target keypoint takes the depth of the nearest valid sparse pixel whose centre lies
             within ``radius`` pixels (Euclidean); without one it is dropped. ``None`` (default): the
-            long image side / :data:`RADIUS_DIVISOR` (2 px at 160x120, 8 px at 640x480), because a
-            LiDAR's samples have a fixed angular spacing, so their pixel spacing grows with the image.
+            long image side / :data:`RADIUS_DIVISOR` (3.6 px at 160x120, 6 px at 270x180, 14 px at
+            640x480), because a LiDAR's samples have a fixed angular spacing, so their pixel spacing
+            grows with the image (with 500 sensor samples at 270x180, one per ~100 pixels, the old
+            long side / 80 = 3.4 px left most matches without depth).
         max_depth_spread: drop a keypoint when the valid sparse depths within ``radius`` differ by more
             than this fraction, ``(max - min) / min`` (it sits on a depth edge and could take either
             side's depth); ``None`` keeps it.
 
-    PnP-RANSAC (``cv2.solvePnPRansac``, EPnP on minimal sets, fixed internal seed, so deterministic):
+    PnP-RANSAC (``cv2.solvePnPRansac``, fixed internal seed, so deterministic):
+        pnp: the robust solver, one of :data:`PNP_METHODS`: ``"epnp"`` (classic RANSAC, EPnP on minimal
+            sets), ``"sqpnp"`` (classic RANSAC, SQPnP hypotheses), ``"magsac"`` (OpenCV's USAC with
+            MAGSAC++ scoring and local optimisation, ``cv2.USAC_MAGSAC``).
         ransac_threshold: inlier reprojection error in pixels (of this image size).
         ransac_iterations: maximum number of hypotheses.
         ransac_confidence: stop early once the best model is this likely to be right.
@@ -121,11 +136,13 @@ class PoseOptions:
     """
 
     max_keypoints: int = kp.DEFAULT_MAX_KEYPOINTS
-    ratio: float | None = kp.DEFAULT_RATIO
-    mutual: bool = False
+    ratio: float | None = None
+    mutual: bool = True
+    exact_matching: bool = True
     detector: dict = field(default_factory=dict)
     radius: float | None = None
     max_depth_spread: float | None = None
+    pnp: str = "magsac"
     ransac_threshold: float = 1.0
     ransac_iterations: int = 1000
     ransac_confidence: float = 0.999
@@ -148,7 +165,7 @@ class PoseOptions:
             ("max_pose_std_px", self.max_pose_std_px > 0),
             ("max_rotation_deg", 0 < self.max_rotation_deg <= 180),
             ("max_depth_spread", self.max_depth_spread is None or self.max_depth_spread >= 0),
-            ("ratio", self.ratio is None or 0 < self.ratio <= 1),
+            ("ratio", self.ratio is None or 0 < self.ratio <= 1), ("pnp", self.pnp in PNP_METHODS),
         ]
         for name, good in checks:
             if not good:
@@ -315,6 +332,33 @@ def pose_uncertainty_px(pts3d_t: np.ndarray, pts2d_s: np.ndarray, K: np.ndarray,
     return float(max(rot_px, tr_px))
 
 
+_LM_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-12)
+"""Levenberg-Marquardt stop: 50 iterations or a step below 1e-12 (OpenCV's default, 20 / FLT_EPSILON,
+can stop a few 1e-5 degrees short of the optimum when started from MAGSAC's weighted solution)."""
+
+
+def _ransac(X: np.ndarray, x: np.ndarray, K: np.ndarray, opt: PoseOptions):
+    """``cv2.solvePnPRansac`` with the solver of ``opt.pnp``: ``(found, rvec, tvec, inliers or None)``."""
+    cv2.setRNGSeed(0)
+    if opt.pnp == "magsac":
+        params = cv2.UsacParams()
+        params.sampler, params.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MAGSAC
+        params.loMethod, params.final_polisher = cv2.LOCAL_OPTIM_SIGMA, cv2.MAGSAC
+        params.threshold, params.confidence = opt.ransac_threshold, opt.ransac_confidence
+        params.maxIterations, params.randomGeneratorState = opt.ransac_iterations, 0
+        try:
+            found, _, rvec, tvec, inl = cv2.solvePnPRansac(X, x, K, np.zeros(0), params=params)
+        except cv2.error:  # USAC raises on hopeless inputs instead of returning False
+            return False, None, None, None
+        inl = None if inl is None else np.asarray(inl).reshape(-1)
+        return bool(found), rvec, tvec, inl
+    flag = cv2.SOLVEPNP_SQPNP if opt.pnp == "sqpnp" else cv2.SOLVEPNP_ITERATIVE
+    found, rvec, tvec, inl = cv2.solvePnPRansac(
+        X, x, K, None, iterationsCount=opt.ransac_iterations, reprojectionError=opt.ransac_threshold,
+        confidence=opt.ransac_confidence, flags=flag)
+    return found, rvec, tvec, inl
+
+
 def pose_from_correspondences(pts3d_t: np.ndarray, pts2d_s: np.ndarray, K: np.ndarray,
                               options: PoseOptions | None = None, n_matches: int | None = None,
                               **overrides) -> PoseEstimate:
@@ -350,20 +394,17 @@ def pose_from_correspondences(pts3d_t: np.ndarray, pts2d_s: np.ndarray, K: np.nd
     nm = n if n_matches is None else int(n_matches)
     if n < opt.min_points_3d:
         return _fail(f"too few 3-D points: {n} < min_points_3d={opt.min_points_3d}", nm, n)
-    cv2.setRNGSeed(0)
-    found, rvec, tvec, inl = cv2.solvePnPRansac(
-        X, x, K, None, iterationsCount=opt.ransac_iterations, reprojectionError=opt.ransac_threshold,
-        confidence=opt.ransac_confidence, flags=cv2.SOLVEPNP_ITERATIVE)
+    found, rvec, tvec, inl = _ransac(X, x, K, opt)
     if not found or inl is None or len(inl) < opt.min_inliers:
         k = 0 if inl is None else len(inl)
         return _fail(f"too few inliers: RANSAC found {k} < min_inliers={opt.min_inliers}", nm, n, k)
     inliers = inl.reshape(-1)
     if opt.refine:
-        rvec, tvec = cv2.solvePnPRefineLM(X[inliers], x[inliers], K, None, rvec, tvec)
+        rvec, tvec = cv2.solvePnPRefineLM(X[inliers], x[inliers], K, None, rvec, tvec, _LM_CRITERIA)
         err, z = _reprojection(X, x, K, rvec, tvec)
         inliers = np.flatnonzero((err < opt.ransac_threshold) & (z > 0))
         if len(inliers) >= opt.min_inliers:
-            rvec, tvec = cv2.solvePnPRefineLM(X[inliers], x[inliers], K, None, rvec, tvec)
+            rvec, tvec = cv2.solvePnPRefineLM(X[inliers], x[inliers], K, None, rvec, tvec, _LM_CRITERIA)
     err, z = _reprojection(X, x, K, rvec, tvec)
     inliers = np.flatnonzero((err < opt.ransac_threshold) & (z > 0))
     med = float(np.median(err[inliers])) if len(inliers) else float("nan")
@@ -398,7 +439,7 @@ def estimate_pose_from_features(feat_t: kp.Features, feat_s: kp.Features, sparse
                                 options: PoseOptions | None = None, **overrides) -> PoseEstimate:
     """:func:`estimate_pose` on features already computed (e.g. one detection per frame for two pairs)."""
     opt = PoseOptions.make(options, **overrides)
-    matches = kp.match_features(feat_t, feat_s, ratio=opt.ratio, mutual=opt.mutual)
+    matches = kp.match_features(feat_t, feat_s, ratio=opt.ratio, mutual=opt.mutual, exact=opt.exact_matching)
     nm = len(matches)
     if nm < opt.min_matches:
         return _fail(f"too few matches: {nm} < min_matches={opt.min_matches}", nm, 0)
