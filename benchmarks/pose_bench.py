@@ -49,23 +49,31 @@ DEFAULT_R2D2 = Path(__file__).resolve().parents[2] / "shared" / "weights" / "r2d
 
 
 def bench_method(seqs: list[sd.io.Sequence], method: str, weights: Path | None, offsets=(-1, 1),
-                 options: P.PoseOptions | None = None) -> dict:
+                 options: P.PoseOptions | None = None, cache: dict | None = None) -> dict:
     """Accuracy and timing of one method over the pairs ``(t, t + offset)`` of ``seqs``.
 
     Each frame is detected once (``options.max_keypoints`` and ``options.detector``) and its features
     reused by every pair; ``det_ms`` is the median detection time per frame, ``match_ms`` the median
-    of matching + lifting + PnP per pair.
+    of matching + lifting + PnP per pair. ``cache`` (a dict) keeps the features and their times for a
+    later call with the same method and detector settings (e.g. another step).
     """
     opt = P.PoseOptions.make(options)
     ests, gts, det_s, pair_s, n_kp = [], [], [], [], []
-    for seq in seqs:
+    for q, seq in enumerate(seqs):
         frames = [seq.frame(i) for i in range(len(seq))]
-        feats = []
-        for f in frames:
-            t0 = time.perf_counter()
-            feats.append(kp.detect_and_describe(f.rgb, method, opt.max_keypoints, weights=weights, **opt.detector))
-            det_s.append(time.perf_counter() - t0)
-            n_kp.append(len(feats[-1]))
+        key = (q, method, opt.max_keypoints, repr(sorted(opt.detector.items())))
+        if cache is None or key not in cache:
+            feats, times = [], []
+            for f in frames:
+                t0 = time.perf_counter()
+                feats.append(kp.detect_and_describe(f.rgb, method, opt.max_keypoints, weights=weights, **opt.detector))
+                times.append(time.perf_counter() - t0)
+            if cache is not None:
+                cache[key] = (feats, times)
+        else:
+            feats, times = cache[key]
+        det_s += times
+        n_kp += [len(f) for f in feats]
         for t in range(len(seq)):
             for s in (t + o for o in offsets):
                 if not 0 <= s < len(seq):
@@ -103,25 +111,30 @@ def print_data_table(title: str, rows: dict[str, dict]) -> None:
 
 
 def _parse_set(items: list[str]) -> dict:
-    """``["pnp=magsac", "radius=none", "ratio=0.8", "mutual=true"]`` -> PoseOptions overrides."""
-    out = {}
+    """``["pnp=magsac", "radius=none", "ratio=0.8", "detector.upscale=3"]`` -> PoseOptions overrides
+    (``detector.NAME`` goes into the ``detector`` dict)."""
+    out: dict = {}
     for item in items:
         if "=" not in item:
             raise SystemExit(f"--set: expected NAME=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         low = v.lower()
         if low in ("none", "null"):
-            out[k] = None
+            val = None
         elif low in ("true", "false"):
-            out[k] = low == "true"
+            val = low == "true"
         else:
             try:
-                out[k] = int(v)
+                val = int(v)
             except ValueError:
                 try:
-                    out[k] = float(v)
+                    val = float(v)
                 except ValueError:
-                    out[k] = v
+                    val = v
+        if k.startswith("detector."):
+            out.setdefault("detector", {})[k.split(".", 1)[1]] = val
+        else:
+            out[k] = val
     return out
 
 
@@ -133,9 +146,9 @@ def bench_data(data: Path, steps: list[int], methods: list[str], weights: Path |
     if not seqs:
         raise SystemExit(f"--data: no sequence folder with poses.txt under {data}")
     opt = P.PoseOptions.make(None, **overrides)
-    out = {}
+    out, cache = {}, {}
     for k in steps:
-        rows = {m: bench_method(seqs, m, weights if m == "r2d2" else None, (k,), opt) for m in methods}
+        rows = {m: bench_method(seqs, m, weights if m == "r2d2" else None, (k,), opt, cache) for m in methods}
         print_data_table(f"{data} step {k} ({sum(len(s) for s in seqs)} frames)", rows)
         out[k] = rows
     return out

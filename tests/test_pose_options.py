@@ -143,5 +143,5 @@ def test_pose_bench_data_on_a_tiny_synthetic_folder(tiny_dataset, capsys):
     r = res[1]["xfeat"]
     assert r["stats"].n_pairs == 5 and r["stats"].ok_rate >= 0.8 and r["stats"].rot_median_deg < 1.0
     assert set(r["reasons"]) == set(P.FAILURE_REASONS) and r["motion_m"] > 0
-    assert bench._parse_set(["ratio=none", "mutual=true", "radius=6", "pnp=magsac"]) == \
-        {"ratio": None, "mutual": True, "radius": 6, "pnp": "magsac"}
+    assert bench._parse_set(["ratio=none", "mutual=true", "radius=6", "pnp=magsac", "detector.upscale=3"]) == \
+        {"ratio": None, "mutual": True, "radius": 6, "pnp": "magsac", "detector": {"upscale": 3}}
