@@ -67,9 +67,21 @@ LIVE: dict = {"width": 96, "height": 72, "train_sequences": 2, "train_seed": 700
 """The live run's data (tiny synthetic rooms) and length."""
 
 
+def _code_fingerprint() -> str:
+    """12 hex digits of the sha256 of the package's Python sources: a new library version gets new runs."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def course_dir() -> Path:
-    """Where the course's shared files go: ``$SELFDECO_COURSE_DIR`` or ``<tmp>/selfdeco_course``."""
-    return Path(os.environ.get("SELFDECO_COURSE_DIR") or Path(tempfile.gettempdir()) / "selfdeco_course")
+    """Where the course's shared files go: ``$SELFDECO_COURSE_DIR`` or ``<tmp>/selfdeco_course``, in a
+    sub-folder per library version (:func:`_code_fingerprint`), so runs made by other code are never reused."""
+    base = Path(os.environ.get("SELFDECO_COURSE_DIR") or Path(tempfile.gettempdir()) / "selfdeco_course")
+    return base / _code_fingerprint()
 
 
 def live_data(root: str | Path | None = None, progress: bool = False) -> Path:
