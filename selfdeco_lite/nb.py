@@ -63,7 +63,7 @@ def setup(seed: int = 0, threads: int = 1, figsize: tuple[float, float] = (8.0, 
 # works on its own (it trains the run itself, identically, when 07 has not left it behind).
 
 LIVE: dict = {"width": 96, "height": 72, "train_sequences": 2, "train_seed": 700, "frames": 12,
-              "val_seed": 800, "val_frames": 8, "steps": 80}
+              "val_seed": 800, "val_frames": 8, "steps": 60}
 """The live run's data (tiny synthetic rooms) and length."""
 
 
