@@ -18,7 +18,8 @@ Pipeline of :func:`estimate_pose`:
 
 Failures are explicit: :class:`PoseEstimate` has ``ok=False``, ``T_s_t=None`` and a ``reason``
 starting with one of :data:`FAILURE_REASONS`. A failed pose is never replaced by the identity (Ma et
-al. 2019 did that, which silently teaches the network that the scene is static).
+al. 2019's loader does that and also swaps the target in as the source, so such a pair adds a zero loss:
+silently dropped rather than flagged; here the photometric term skips it and the count is logged).
 
 :func:`precompute_poses` caches the poses of a whole dataset (``python -m selfdeco_lite poses``) so that
 training never recomputes them; :func:`read_pose_cache` reads them back.
