@@ -100,7 +100,8 @@ def _pose_stage(seqs: list[Path], progress: bool) -> dict:
     """PnP-RANSAC poses (XFeat) for every adjacent pair, cached; their errors against poses.txt."""
     from .pose import evaluate_poses, precompute_poses, read_pose_cache
 
-    precompute_poses(seqs[0].parent, method="xfeat", offsets=(-1, 1), progress=progress)
+    # the demo has just rewritten its data: a cache left by an earlier run (other options) is recomputed
+    precompute_poses(seqs[0].parent, method="xfeat", offsets=(-1, 1), progress=progress, overwrite=True)
     est, gt = [], []
     for p in seqs:
         seq, cache = io.read_sequence(p), read_pose_cache(p, method="xfeat", offsets=(-1, 1))

@@ -194,7 +194,15 @@ def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), st
     paths = synthetic.write_synthetic_dataset(train_dir, t["sequences"], seed=t["seed"], frames=t["frames"],
                                               width=r["width"], height=r["height"])
     evaluation_rooms(eval_dir)
-    precompute_poses(train_dir, progress=progress)
+    try:
+        precompute_poses(train_dir, progress=progress)
+    except ValueError as e:  # a cache from other pose options (another version): the old run used those poses
+        print(f"{e}\n-> recomputing the poses and training from scratch", flush=True)
+        precompute_poses(train_dir, progress=progress, overwrite=True)
+        import shutil
+
+        shutil.rmtree(work / "run", ignore_errors=True)
+        (work / "train_seconds.txt").unlink(missing_ok=True)
     caches = [read_pose_cache(p) for p in paths]
     poses_ok = int(sum(c.valid.sum() for c in caches))
     poses_total = int(sum(c.valid.sum() + len(c.reasons) for c in caches))

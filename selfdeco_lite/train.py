@@ -597,15 +597,18 @@ class ModelPredictor:
     """A trained model as an evaluation predictor: ``(rgb (H,W,3) uint8, sparse (H,W) m, K) -> depth (H,W)``.
 
     The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
-    The first input whose sparse density (measured pixels per pixel) lies more than a factor of
-    ``DENSITY_TOLERANCE`` outside the range seen in training (the checkpoint's ``density`` = (min, max))
-    raises a ``UserWarning``: unnormalised sparse convolutions respond to density, so e.g. training at 640x480
-    and evaluating 500 points on the 304x228 NYUv2 crop (4.4x denser) is a different input distribution.
-    The range, not the mean, is the reference: the frames of one LiDAR sequence vary by up to 7x (a wall
-    close to the camera, the synthetic rooms' 2.5 %-17 %).
+    Density check: unnormalised sparse convolutions respond to the density of the input (measured pixels
+    per pixel), so e.g. training at 640x480 and evaluating 500 points on the 304x228 NYUv2 crop (4.4x
+    denser) is a different input distribution. The reference is the range seen in training (the
+    checkpoint's ``density`` = (min, max)), since the frames of one LiDAR sequence vary by up to 7x (a wall
+    close to the camera: the synthetic rooms' 2.5 %-17 %). A ``UserWarning`` is raised once, when the
+    *median* density of the inputs seen so far lies more than ``DENSITY_TOLERANCE`` outside that range,
+    from the ``MIN_INPUTS``-th input on; before that only a gross mismatch (``2 * DENSITY_TOLERANCE``) warns,
+    so that one unusual frame of the right kind of data does not.
     """
 
     DENSITY_TOLERANCE = 3.0
+    MIN_INPUTS = 5
 
     def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
         self.checkpoint = str(checkpoint)
@@ -614,6 +617,7 @@ class ModelPredictor:
         self.model = load_model(ckpt, self.device)
         self.train_density = self.density_range(ckpt.get("density"))
         self._warned = False
+        self._densities: list[float] = []
 
     @staticmethod
     def density_range(stored: float | tuple[float, float] | None) -> tuple[float, float] | None:
@@ -629,16 +633,19 @@ class ModelPredictor:
     def _check_density(self, sparse: np.ndarray) -> None:
         if self._warned or not self.train_density:
             return
-        density = float((np.asarray(sparse) > 0).mean())
+        self._densities.append(float((np.asarray(sparse) > 0).mean()))
+        n, density = len(self._densities), float(np.median(self._densities))
+        tol = self.DENSITY_TOLERANCE * (1 if n >= self.MIN_INPUTS else 2)
         lo, hi = self.train_density
-        if not lo / self.DENSITY_TOLERANCE <= density <= hi * self.DENSITY_TOLERANCE:
+        if not lo / tol <= density <= hi * tol:
             import warnings
 
             self._warned = True
-            warnings.warn(f"{self.checkpoint}: the sparse input has {density:.2%} measured pixels, outside "
-                          f"{self.DENSITY_TOLERANCE:g}x the training data's range {lo:.2%}-{hi:.2%}; the model was "
-                          "trained on a different density (another image size or sampling?) and may be off. "
-                          "Evaluate at the training geometry.", UserWarning, stacklevel=3)
+            what = "the sparse input has" if n == 1 else f"the {n} sparse inputs so far have a median of"
+            warnings.warn(f"{self.checkpoint}: {what} {density:.2%} measured pixels, outside {tol:g}x the training "
+                          f"data's range {lo:.2%}-{hi:.2%}; the model was trained on a different density (another "
+                          "image size or sampling?) and may be off. Evaluate at the training geometry.",
+                          UserWarning, stacklevel=3)
 
     @torch.no_grad()
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:

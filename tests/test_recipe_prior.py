@@ -356,8 +356,10 @@ def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_p
     few = np.zeros_like(sparse)
     few[10:40:10, 10:60:10] = 2.0  # 15 points: far below the training density
     assert (few > 0).mean() < lo / train.ModelPredictor.DENSITY_TOLERANCE
+    pred = train.ModelPredictor(tmp_path / "run" / "checkpoint.pt")
     with pytest.warns(UserWarning, match="training data's range"):
-        pred(rgb, few)
+        for _ in range(train.ModelPredictor.MIN_INPUTS):  # consistently too sparse: warns by the 5th input
+            pred(rgb, few)
 
 
 def test_predictor_density_check_uses_the_training_range_and_reads_old_checkpoints(tmp_path):
@@ -365,17 +367,30 @@ def test_predictor_density_check_uses_the_training_range_and_reads_old_checkpoin
     checkpoint from before the range was stored (a float mean) still gets a check, 3x around the mean."""
     import warnings
 
-    pred = train.ModelPredictor.__new__(train.ModelPredictor)
-    pred.checkpoint, pred._warned, pred.train_density = "x", False, (0.025, 0.17)
-    sparse = np.zeros((100, 100), np.float32)
-    sparse.flat[::40] = 1.0  # 2.5 %
+    def fresh():
+        pred = train.ModelPredictor.__new__(train.ModelPredictor)
+        pred.checkpoint, pred._warned, pred._densities, pred.train_density = "x", False, [], (0.025, 0.17)
+        return pred
+
+    def sparse_every(k):
+        s = np.zeros((100, 100), np.float32)
+        s.flat[::k] = 1.0
+        return s
+
+    pred = fresh()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        pred._check_density(sparse)
-    sparse[:] = 0
-    sparse.flat[::200] = 1.0  # 0.5 %: below 2.5 % / 3
-    with pytest.warns(UserWarning, match="outside 3x"):
-        pred._check_density(sparse)
+        for k in (40, 40, 200, 40, 40, 40):  # 2.5 % frames and one 0.5 % frame: the median stays in range
+            pred._check_density(sparse_every(k))
+    pred = fresh()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for _ in range(4):
+            pred._check_density(sparse_every(200))  # 0.5 %: < 2.5 % / 3, but not a gross (6x) mismatch yet
+    with pytest.warns(UserWarning, match="the 5 sparse inputs so far have a median of 0.50%.*outside 3x"):
+        pred._check_density(sparse_every(200))
+    with pytest.warns(UserWarning, match="the sparse input has 0.25%.*outside 6x"):
+        fresh()._check_density(sparse_every(400))  # one grossly sparse frame warns at once
     assert train.ModelPredictor.density_range(0.1) == pytest.approx((0.1 / 1.5, 0.15))
     assert train.ModelPredictor.density_range([0.02, 0.2]) == (0.02, 0.2)
     assert train.ModelPredictor.density_range(None) is None
