@@ -91,20 +91,33 @@ def bench_method(seqs: list[sd.io.Sequence], method: str, weights: Path | None, 
             "keypoints": float(np.mean(n_kp)), "reasons": reasons, "motion_m": motion, "estimates": ests}
 
 
-def print_data_table(title: str, rows: dict[str, dict]) -> None:
-    """Table of a ``--data`` run: accuracy, error / motion, ms per frame and per pair, failure reasons."""
-    head = (f"{'run':16s} {'pairs':>5s} {'ok%':>6s} {'succ%':>6s} {'wrong':>5s} {'rot med':>8s} {'rot p90':>8s} "
-            f"{'tr med':>7s} {'tr p90':>7s} {'tr/mot%':>7s} {'motion':>7s} {'ms/frame':>8s} {'ms/pair':>8s}")
-    print(f"\n== {title}  (rotation in deg, translation and motion in cm; ms/pair = matching + PnP + one "
-          f"detection; {torch.get_num_threads()} torch threads, {cv2.getNumThreads()} OpenCV threads)")
+_ACCURACY = [("pairs", 5, lambda s, r: f"{s.n_pairs:5d}"), ("ok%", 6, lambda s, r: f"{100 * s.ok_rate:6.1f}"),
+             ("succ%", 6, lambda s, r: f"{100 * s.success_rate:6.1f}"), ("wrong", 5, lambda s, r: f"{s.n_wrong_ok:5d}"),
+             ("rot med", 8, lambda s, r: f"{s.rot_median_deg:8.3f}"), ("rot p90", 8, lambda s, r: f"{s.rot_p90_deg:8.3f}"),
+             ("tr med", 7, lambda s, r: f"{100 * s.trans_median_m:7.2f}"),
+             ("tr p90", 7, lambda s, r: f"{100 * s.trans_p90_m:7.2f}"),
+             ("tr/mot%", 7, lambda s, r: f"{s.trans_median_pct:7.1f}")]
+"""The accuracy columns both tables share: (header, width, cell of (stats, row))."""
+
+
+def _print_rows(title: str, rows: dict[str, dict], name: str, name_width: int, extra: list) -> None:
+    """One table: a name column, :data:`_ACCURACY`, then ``extra`` columns, one line per row."""
+    cols = _ACCURACY + extra
+    head = f"{name:{name_width}s} " + " ".join(f"{h:>{w}s}" for h, w, _ in cols)
+    print(title)
     print(head)
     print("-" * len(head))
-    for name, r in rows.items():
-        s = r["stats"]
-        print(f"{name:16s} {s.n_pairs:5d} {100 * s.ok_rate:6.1f} {100 * s.success_rate:6.1f} {s.n_wrong_ok:5d} "
-              f"{s.rot_median_deg:8.3f} {s.rot_p90_deg:8.3f} {100 * s.trans_median_m:7.2f} {100 * s.trans_p90_m:7.2f} "
-              f"{s.trans_median_pct:7.1f} {100 * r['motion_m']:7.1f} {r['det_ms']:8.1f} "
-              f"{r['det_ms'] + r['match_ms']:8.1f}")
+    for key, r in rows.items():
+        print(f"{key:{name_width}s} " + " ".join(cell(r["stats"], r) for _, _, cell in cols))
+
+
+def print_data_table(title: str, rows: dict[str, dict]) -> None:
+    """Table of a ``--data`` run: accuracy, error / motion, ms per frame and per pair, failure reasons."""
+    _print_rows(f"\n== {title}  (rotation in deg, translation and motion in cm; ms/pair = matching + PnP + one "
+                f"detection; {torch.get_num_threads()} torch threads, {cv2.getNumThreads()} OpenCV threads)",
+                rows, "run", 16, [("motion", 7, lambda s, r: f"{100 * r['motion_m']:7.1f}"),
+                                  ("ms/frame", 8, lambda s, r: f"{r['det_ms']:8.1f}"),
+                                  ("ms/pair", 8, lambda s, r: f"{r['det_ms'] + r['match_ms']:8.1f}")])
     print("failure reasons (pairs): " + "; ".join(
         f"{name}: " + ", ".join(f"{k} {v}" for k, v in r["reasons"].items() if v) if any(r["reasons"].values())
         else f"{name}: none" for name, r in rows.items()))
@@ -155,16 +168,10 @@ def bench_data(data: Path, steps: list[int], methods: list[str], weights: Path |
 
 
 def print_table(size: str, rows: dict[str, dict]) -> None:
-    head = (f"{'method':7s} {'pairs':>5s} {'ok%':>6s} {'succ%':>6s} {'wrong':>5s} {'rot med':>8s} {'rot p90':>8s} "
-            f"{'tr med':>7s} {'tr p90':>7s} {'tr %':>6s} {'kpts':>5s} {'det ms':>7s} {'ms/pair':>8s}")
-    print(f"\n== {size}  (rotation in deg, translation in cm; {torch.get_num_threads()} torch threads)")
-    print(head)
-    print("-" * len(head))
-    for name, r in rows.items():
-        s = r["stats"]
-        print(f"{name:7s} {s.n_pairs:5d} {100 * s.ok_rate:6.1f} {100 * s.success_rate:6.1f} {s.n_wrong_ok:5d} "
-              f"{s.rot_median_deg:8.3f} {s.rot_p90_deg:8.3f} {100 * s.trans_median_m:7.2f} {100 * s.trans_p90_m:7.2f} "
-              f"{s.trans_median_pct:6.1f} {r['keypoints']:5.0f} {r['det_ms']:7.1f} {r['pair_ms']:8.1f}")
+    _print_rows(f"\n== {size}  (rotation in deg, translation in cm; {torch.get_num_threads()} torch threads)",
+                rows, "method", 7, [("kpts", 5, lambda s, r: f"{r['keypoints']:5.0f}"),
+                                    ("det ms", 7, lambda s, r: f"{r['det_ms']:7.1f}"),
+                                    ("ms/pair", 8, lambda s, r: f"{r['pair_ms']:8.1f}")])
 
 
 def main(argv: list[str] | None = None) -> int:
