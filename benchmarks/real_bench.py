@@ -25,7 +25,6 @@ import numpy as np
 import torch
 
 from selfdeco_lite import evaluate, io, train
-from selfdeco_lite.metrics import aggregate_metrics, depth_metrics, far_from_points
 
 RUNS: dict[str, dict] = {
     "recipe": {},
@@ -45,19 +44,8 @@ RUNS: dict[str, dict] = {
 
 def score(predictor, val: Path, radius: float) -> dict:
     """Mean metrics over every validation frame, and RMSE on the pixels far from the sparse points."""
-    per_image, far = [], []
-    for root in io.find_sequences(val):
-        seq = io.read_sequence(root)
-        for i in range(len(seq)):
-            f = seq.frame(i)
-            pred = evaluate.predict(predictor, f.rgb, f.sparse, seq.K)
-            per_image.append(depth_metrics(pred, f.gt))
-            gt_far = np.where(far_from_points(f.sparse, radius), f.gt, 0)
-            if (gt_far > 0).any():
-                far.append(depth_metrics(pred, gt_far))
-    mean = aggregate_metrics(per_image)
-    return {"rmse": mean["rmse"], "mae": mean["mae"], "delta1": mean["delta1"],
-            "rmse_far": aggregate_metrics(far)["rmse"]}
+    m = evaluate.evaluate_far({"run": predictor}, val, radius)["run"]
+    return {k: m[k] for k in ("rmse", "mae", "delta1", "rmse_far")}
 
 
 def figure(predictor_model, baseline, val: Path, path: Path) -> None:

@@ -33,9 +33,10 @@ from . import io, real_data
 from .baselines import BASELINES, make_baseline
 from .download import progress
 from .geometry import sample_sparse
-from .metrics import METRIC_KEYS, aggregate_metrics, depth_metrics, to_units, unit_labels
+from .metrics import METRIC_KEYS, aggregate_metrics, depth_metrics, far_from_points, to_units, unit_labels
 
 __all__ = ["Predictor", "make_predictor", "predict", "markdown_table", "kitti_interpolate_background", "evaluate_folder",
+           "evaluate_far",
            "evaluate_nyuv2", "evaluate_kitti", "format_table", "write_results", "add_cli", "cmd_evaluate"]
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], "np.ndarray | torch.Tensor"]
@@ -172,6 +173,30 @@ def evaluate_folder(data: str | Path, predictor: Predictor, min_depth: float | N
                           **depth_metrics(pred, f.gt, min_depth=min_depth, max_depth=max_depth)})
     settings = {"data": str(data), "sequences": len(seqs), "min_depth": min_depth, "max_depth": max_depth}
     return _finish("folder", predictor, units, per_image, settings, t0)
+
+
+def evaluate_far(predictors: dict[str, Predictor], data: str | Path, far_radius: float = 5.0) -> dict[str, dict]:
+    """For each named predictor, over every frame with ``gt/`` under ``data``: RMSE / MAE / delta1 (mean over
+    images) and ``rmse_far``, the RMSE on pixels farther than ``far_radius`` px from every sparse point
+    (:func:`selfdeco_lite.metrics.far_from_points`: where a completion must infer depth, and where blob or
+    lattice artefacts show), with the number of ``images``."""
+    frames = [(s, i) for s in map(io.read_sequence, io.find_sequences(data)) if s.has_gt for i in range(len(s))]
+    if not frames:
+        raise ValueError(f"{data}: no sequence folder with gt/ found")
+    out = {}
+    for name, predictor in predictors.items():
+        per_image, far = [], []
+        for seq, i in frames:
+            f = seq.frame(i)
+            pred = predict(predictor, f.rgb, f.sparse, seq.K)
+            per_image.append(depth_metrics(pred, f.gt))
+            gt_far = np.where(far_from_points(f.sparse, far_radius), f.gt, 0)
+            if (gt_far > 0).any():
+                far.append(depth_metrics(pred, gt_far))
+        mean = aggregate_metrics(per_image)
+        out[name] = {"rmse": mean["rmse"], "mae": mean["mae"], "delta1": mean["delta1"],
+                     "rmse_far": aggregate_metrics(far)["rmse"], "images": len(per_image)}
+    return out
 
 
 def evaluate_nyuv2(mat_path: str | Path, predictor: Predictor, split_path: str | Path | None = None,

@@ -21,7 +21,6 @@ import subprocess
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from . import io, synthetic
@@ -89,26 +88,10 @@ def evaluation_rooms(root: str | Path) -> list[Path]:
 
 
 def evaluate_rooms(predictors: dict, data: str | Path, far_radius: float = RECIPE["far_radius"]) -> dict:
-    """RMSE / MAE / delta1 (mean over images) and RMSE on pixels farther than ``far_radius`` px from every
-    sparse point, for each named predictor on every frame under ``data``."""
-    from .evaluate import predict
-    from .metrics import aggregate_metrics, depth_metrics, far_from_points
+    """The card's metrics (:func:`selfdeco_lite.evaluate.evaluate_far`) for each named predictor on ``data``."""
+    from .evaluate import evaluate_far
 
-    frames = [(s, i) for s in map(io.read_sequence, io.find_sequences(data)) for i in range(len(s))]
-    out = {}
-    for name, predictor in predictors.items():
-        per_image, far = [], []
-        for seq, i in frames:
-            f = seq.frame(i)
-            pred = predict(predictor, f.rgb, f.sparse, seq.K)
-            per_image.append(depth_metrics(pred, f.gt))
-            gt_far = np.where(far_from_points(f.sparse, far_radius), f.gt, 0)
-            if (gt_far > 0).any():
-                far.append(depth_metrics(pred, gt_far))
-        mean = aggregate_metrics(per_image)
-        out[name] = {"rmse": mean["rmse"], "mae": mean["mae"], "delta1": mean["delta1"],
-                     "rmse_far": aggregate_metrics(far)["rmse"], "images": len(per_image)}
-    return out
+    return evaluate_far(predictors, data, far_radius)
 
 
 def export(checkpoint: str | Path, out: str | Path = WEIGHTS) -> Path:

@@ -64,3 +64,13 @@ def test_export_halves_the_weights_and_loads_like_a_trainer_checkpoint(tmp_path,
         a, b = full(rgb, sparse)["depth"], half(rgb, sparse)["depth"]
     assert out.stat().st_size < 0.6 * (tmp_path / "run" / "checkpoint.pt").stat().st_size
     np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=2e-2)
+
+
+def test_evaluate_far_scores_the_far_pixels_and_needs_gt(tmp_path, data_root):
+    nn = evaluate.make_predictor(baseline="nn")
+    res = evaluate.evaluate_far({"nn": nn}, data_root, far_radius=2.0)["nn"]
+    whole = evaluate.evaluate_folder(data_root, nn, show_progress=False)["mean"]
+    assert res["images"] == whole["n_images"] and res["rmse"] == pytest.approx(whole["rmse"])
+    assert res["rmse_far"] > res["rmse"], "far from the points the fill is worse than on average"
+    with pytest.raises(ValueError, match="gt/"):
+        evaluate.evaluate_far({"nn": nn}, tmp_path)
