@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test test-lib test-notebooks lab notebooks pretrained clean
+.PHONY: setup demo lint test test-fast test-lib test-notebooks lab notebooks pretrained clean
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -23,8 +23,16 @@ demo: setup
 pretrained: setup
 	$(BIN)/python -m selfdeco_lite pretrained
 
-## Unit tests, then every notebook under nbval (stored outputs compared).
-test: setup test-lib test-notebooks
+## The linter (ruff, settings in pyproject.toml): the library, tests, notebooks, benchmarks and scripts.
+lint: setup
+	$(BIN)/ruff check .
+
+## Lint, unit tests, then every notebook under nbval (stored outputs compared).
+test: setup lint test-lib test-notebooks
+
+## The unit tests without the slow ones (@pytest.mark.slow: DDP, long XFeat runs): the edit-test loop.
+test-fast: setup
+	$(BIN)/python -m pytest tests/ -m "not slow"
 
 test-lib: setup
 	$(BIN)/python -m pytest tests/ --durations=10
