@@ -117,7 +117,8 @@ def gemm_floor(case, device, repeats):
     for m in sorted({min(n, default_chunk(max(c, cg), 3, device)), n}):
         g = torch.Generator().manual_seed(0)
         wt, u, gy = (torch.randn(*s, generator=g).to(device) for s in ((c, 9 * c), (9 * c, m), (c, m)))
-        prods = (lambda: wt @ u, lambda: gy @ u.t(), lambda: wt.t() @ gy)
+        # Bind this iteration's operands as defaults (each lambda is called only within this iteration).
+        prods = (lambda wt=wt, u=u: wt @ u, lambda gy=gy, u=u: gy @ u.t(), lambda wt=wt, gy=gy: wt.t() @ gy)
         times = []
         for prod in prods:  # warm-up
             prod()
@@ -188,7 +189,7 @@ def peak_bytes_rss(method, case, threads):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--case", action="append", help="B,C,H,W,Cg (repeatable); default: %s" % DEFAULT_CASES)
+    ap.add_argument("--case", action="append", help=f"B,C,H,W,Cg (repeatable); default: {DEFAULT_CASES}")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
     ap.add_argument("--rss", action="store_true", help="also measure peak RSS in subprocesses (CPU)")

@@ -93,7 +93,8 @@ def bench_method(seqs: list[sd.io.Sequence], method: str, weights: Path | None, 
 
 _ACCURACY = [("pairs", 5, lambda s, r: f"{s.n_pairs:5d}"), ("ok%", 6, lambda s, r: f"{100 * s.ok_rate:6.1f}"),
              ("succ%", 6, lambda s, r: f"{100 * s.success_rate:6.1f}"), ("wrong", 5, lambda s, r: f"{s.n_wrong_ok:5d}"),
-             ("rot med", 8, lambda s, r: f"{s.rot_median_deg:8.3f}"), ("rot p90", 8, lambda s, r: f"{s.rot_p90_deg:8.3f}"),
+             ("rot med", 8, lambda s, r: f"{s.rot_median_deg:8.3f}"),
+             ("rot p90", 8, lambda s, r: f"{s.rot_p90_deg:8.3f}"),
              ("tr med", 7, lambda s, r: f"{100 * s.trans_median_m:7.2f}"),
              ("tr p90", 7, lambda s, r: f"{100 * s.trans_p90_m:7.2f}"),
              ("tr/mot%", 7, lambda s, r: f"{s.trans_median_pct:7.1f}")]

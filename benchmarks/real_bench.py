@@ -98,7 +98,8 @@ def main() -> None:
         tr.fit()
         speed = tr.step * cfg.batch_size / (time.perf_counter() - t0)
         predictor = train.ModelPredictor(out / "checkpoint.pt")
-        rows.append({"method": run + args.tag, "img/s": f"{speed:.1f}", "steps": tr.step, **score(predictor, args.val_data, args.far)})
+        rows.append({"method": run + args.tag, "img/s": f"{speed:.1f}", "steps": tr.step,
+                     **score(predictor, args.val_data, args.far)})
         print(rows[-1], flush=True)
         figure(predictor, evaluate.make_predictor(baseline="nn"), args.val_data, out / "val_frame.png")
     for r in rows:

@@ -71,8 +71,8 @@ def main() -> None:
     keys = ("rmse", "mae", "abs_rel", "delta1")
     rows = []
     for name in ("nn", "ipbasic"):
-        res = evaluate.evaluate_folder(val, evaluate.make_predictor(baseline=name, max_depth=synthetic.DEFAULT_MAX_DEPTH),
-                                       show_progress=False)
+        predictor = evaluate.make_predictor(baseline=name, max_depth=synthetic.DEFAULT_MAX_DEPTH)
+        res = evaluate.evaluate_folder(val, predictor, show_progress=False)
         rows.append({"method": name, "img/s (160x120)": "-", "steps": "-", **{k: res["mean"][k] for k in keys}})
     for variant in args.variants:
         recipe = {**train.CPU_RECIPE, "variant": variant, "pose": args.pose, "progress": False}

@@ -87,8 +87,10 @@ def draw() -> Figure:
     d.box("rgb", 0.8, 47.0, 10.0, 6.0, "RGB image\n$I_t$", INPUT)
     d.box("sparse", 0.8, 38.0, 10.0, 6.8, "sparse depth $S_t$\n(LiDAR projection\nor 500 samples)", INPUT, "01")
     d.box("rgbenc", 15.0, 47.0, 16.0, 7.0, "RGB encoder\nResNet-34\n[cpu recipe: ResNet-18 / 4]", NET, "06")
-    d.box("depthenc", 15.0, 37.5, 16.0, 7.4, "depth encoder\ndeep stack of sparse\nconvolutions (no mask norm.)", NET, "05")
-    d.box("pac", 35.0, 37.5, 16.0, 7.4, "PAC fusion: image features\nguide the depth features\n(the PACs sit in the\ndepth encoder)", NET, "06")
+    d.box("depthenc", 15.0, 37.5, 16.0, 7.4, "depth encoder\ndeep stack of sparse\nconvolutions (no mask norm.)",
+          NET, "05")
+    d.box("pac", 35.0, 37.5, 16.0, 7.4, "PAC fusion: image features\nguide the depth features\n"
+          "(the PACs sit in the\ndepth encoder)", NET, "06")
     d.box("dec", 55.0, 41.5, 12.0, 8.0, "decoder\n(Ma et al. 2019)\ntransposed convs\n+ skips", NET, "06")
     d.box("sig", 70.0, 41.5, 10.0, 8.0, "sigmoid\n$\\to$ inverse\ndepth $\\hat d_t$", NET, "06")
     d.box("depth", 85.0, 41.5, 13.5, 8.0, "dense depth\n$\\hat D_t = 1 / \\hat d_t$\n(metres)", INPUT)
@@ -113,15 +115,15 @@ def draw() -> Figure:
             color="#3a5f8f", fontweight="bold")
 
     d.box("frames", 0.8, 17.0, 12.0, 7.0, "adjacent frames\n$I_s$, $s \\in \\{t-1, t+1\\}$", INPUT)
-    d.box("pose", 16.0, 16.0, 18.5, 9.0, "keypoints + matching\n+ PnP-RANSAC on $S_t$\n$\\to$ pose $T_{t\\to s}$ (metric)\n"
-          "[paper: R2D2; here: XFeat]", TRAIN, "02")
-    d.box("warp", 38.0, 16.0, 16.0, 9.0, "inverse warp\n$I'_t = I_s\\langle\\pi(K\\,T_{t\\to s}\\,\\hat D_t\\,K^{-1}x)\\rangle$\n"
-          "bilinear sampling", TRAIN, "03")
+    d.box("pose", 16.0, 16.0, 18.5, 9.0, "keypoints + matching\n+ PnP-RANSAC on $S_t$\n"
+          "$\\to$ pose $T_{t\\to s}$ (metric)\n[paper: R2D2; here: XFeat]", TRAIN, "02")
+    d.box("warp", 38.0, 16.0, 16.0, 9.0, "inverse warp\n"
+          "$I'_t = I_s\\langle\\pi(K\\,T_{t\\to s}\\,\\hat D_t\\,K^{-1}x)\\rangle$\nbilinear sampling", TRAIN, "03")
     d.box("photo", 58.0, 16.0, 18.0, 9.0, "photometric loss\n$0.85\\,\\frac{1-\\mathrm{SSIM}}{2} + 0.15\\,L_1$\n"
           "against $I_t$: min over sources,\nauto-mask", LOSS, "04")
     d.box("sparseloss", 38.0, 4.5, 16.0, 7.0, "sparse-depth loss\n$\\sum_{\\Omega} |\\hat D_t - S_t|$ (L1)", LOSS, "04")
-    d.box("smooth", 58.0, 4.5, 18.0, 7.0, "edge-aware smoothness of\n$\\hat d_t / \\overline{\\hat d_t}$, weighted by $I_t$'s edges",
-          LOSS, "04")
+    d.box("smooth", 58.0, 4.5, 18.0, 7.0,
+          "edge-aware smoothness of\n$\\hat d_t / \\overline{\\hat d_t}$, weighted by $I_t$'s edges", LOSS, "04")
     d.box("total", 80.5, 9.0, 18.0, 12.0, "total loss\n$L_{photo}$\n$+ \\lambda_d L_{depth}$ ($\\lambda_d = 0.001$)\n"
           "$+ \\lambda_s L_{smooth}$ ($\\lambda_s = 0.1$)", LOSS, "04")
 
