@@ -48,6 +48,7 @@ from torch import Tensor, nn
 
 from .pac import PacConv2d
 from .sparse_conv import SparseConv2d, SparseConvBlock, SparseSequential
+from .utils import IMAGENET_MEAN, IMAGENET_STD  # re-exported: model.IMAGENET_MEAN / IMAGENET_STD keep working
 
 __all__ = [
     "VARIANTS", "IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock", "ResNetEncoder", "PlainConvBlock", "DepthEncoder",
@@ -57,8 +58,6 @@ __all__ = [
 
 VARIANTS = ("1e-1d", "2e-1d", "2es-1d", "2es-1dp")
 RESNET_BLOCKS = {"resnet18": (2, 2, 2, 2), "resnet34": (3, 4, 6, 3)}
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 PAD_MULTIPLE = 32
 
 
