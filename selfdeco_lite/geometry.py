@@ -45,13 +45,21 @@ __all__ = [
 def check_shape(x: Tensor, shape: Sequence[int | str], name: str) -> None:
     """Raise ``ValueError`` unless ``x`` is a tensor whose shape matches ``shape``.
 
-    ``shape`` entries are ints (must match) or strings (any size, e.g. ``"B"``).
+    ``shape`` entries are ints (must match) or strings (any size, e.g. ``"B"``); the message names the
+    argument ``name``, the expected and the actual shape. Every public entry point that takes tensors
+    checks them with this one function (``warp``, ``losses``, ``sparse_conv``, ``pac``, ``model``).
+
+    >>> check_shape(torch.zeros(2, 1, 4, 5), ["B", 1, "H", "W"], "depth")  # passes silently
+    >>> check_shape(torch.zeros(2, 3, 4, 5), ["B", 1, "H", "W"], "depth")
+    Traceback (most recent call last):
+    ...
+    ValueError: depth: expected shape (B, 1, H, W), got (2, 3, 4, 5)
     """
+    want = "(" + ", ".join(str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
     if not isinstance(x, Tensor):
-        raise ValueError(f"{name}: expected a torch.Tensor of shape {tuple(shape)}, got {type(x).__name__}")
+        raise ValueError(f"{name}: expected a torch.Tensor of shape {want}, got {type(x).__name__}")
     ok = x.dim() == len(shape) and all(isinstance(s, str) or x.shape[i] == s for i, s in enumerate(shape))
     if not ok:
-        want = "(" + ", ".join(str(s) for s in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {tuple(x.shape)}")
 
 

@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .geometry import check_shape
 from .pac import PacConv2d
 from .sparse_conv import SparseConv2d, SparseConvBlock, SparseSequential
 from .utils import IMAGENET_MEAN, IMAGENET_STD  # re-exported: model.IMAGENET_MEAN / IMAGENET_STD keep working
@@ -489,21 +490,15 @@ class SelfDeco(nn.Module):
             head.bias[-1:].fill_(float(np.log(s / (1 - s))))
 
     def _check_inputs(self, rgb: Tensor, sparse: Tensor, prior: Tensor | None) -> None:
-        if not isinstance(rgb, Tensor) or rgb.dim() != 4 or rgb.shape[1] != 3:
-            raise ValueError(f"rgb: expected shape (B, 3, H, W), got {getattr(rgb, 'shape', type(rgb).__name__)}")
-        if not isinstance(sparse, Tensor) or sparse.dim() != 4 or sparse.shape[1] != 1:
-            raise ValueError(f"sparse: expected shape (B, 1, H, W), got "
-                             f"{getattr(sparse, 'shape', type(sparse).__name__)}")
-        if sparse.shape[0] != rgb.shape[0] or sparse.shape[2:] != rgb.shape[2:]:
-            raise ValueError(f"sparse: expected shape ({rgb.shape[0]}, 1, {rgb.shape[2]}, {rgb.shape[3]}) to match "
-                             f"rgb, got {tuple(sparse.shape)}")
+        check_shape(rgb, ["B", 3, "H", "W"], "rgb")
+        check_shape(sparse, ["B", 1, "H", "W"], "sparse")
+        b, _, h, w = rgb.shape
+        if sparse.shape[0] != b or sparse.shape[2:] != rgb.shape[2:]:
+            raise ValueError(f"sparse: expected shape ({b}, 1, {h}, {w}) to match rgb, got {tuple(sparse.shape)}")
         if prior is not None:
             if self.prior is None:
                 raise ValueError("prior: this model has no prior (prior=None); pass none")
-            want = (sparse.shape[0], 2, *sparse.shape[2:])
-            if not isinstance(prior, Tensor) or tuple(prior.shape) != want:
-                raise ValueError(f"prior: expected (fill, mask) of shape {want}, got "
-                                 f"{getattr(prior, 'shape', type(prior).__name__)}")
+            check_shape(prior, [b, 2, h, w], "prior (fill, mask)")
 
     def compute_prior(self, sparse: Tensor) -> Tensor:
         """(fill, mask) of ``sparse`` (B, 1, H, W) metres -> (B, 2, H, W), per image on the CPU

@@ -37,6 +37,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
+from .geometry import check_shape
+
 __all__ = ["PacConv2d", "pac_conv2d", "pac_conv2d_unfold", "pac_kernel", "pac_output_size", "default_chunk",
            "KERNEL_FLOOR"]
 
@@ -47,10 +49,9 @@ __all__ = ["PacConv2d", "pac_conv2d", "pac_conv2d_unfold", "pac_kernel", "pac_ou
 def _check_args(x: Tensor, guide: Tensor, weight: Tensor, bias: Tensor | None, dilation: int,
                 padding: int | None) -> tuple[int, int]:
     """Validate the inputs of a PAC call; return ``(padding, half_window)``."""
-    for name, t, nd in (("x", x, 4), ("guide", guide, 4), ("weight", weight, 4)):
-        if not isinstance(t, Tensor) or t.dim() != nd:
-            got = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
-            raise ValueError(f"{name}: expected a {nd}-D tensor, got {got}")
+    check_shape(x, ["B", "Cin", "H", "W"], "x")
+    check_shape(guide, ["B", "Cg", "H", "W"], "guide")
+    check_shape(weight, ["Cout", "Cin", "k", "k"], "weight")
     if guide.shape[0] != x.shape[0] or guide.shape[2:] != x.shape[2:]:
         raise ValueError(f"guide: expected shape (B, Cg, H, W) = ({x.shape[0]}, Cg, {x.shape[2]}, {x.shape[3]}) "
                          f"to match x, got {tuple(guide.shape)}")
@@ -59,8 +60,8 @@ def _check_args(x: Tensor, guide: Tensor, weight: Tensor, bias: Tensor | None, d
         raise ValueError(f"weight: expected {x.shape[1]} input channels (from x), got shape {tuple(weight.shape)}")
     if kh != kw or kh % 2 == 0:
         raise ValueError(f"weight: expected a square odd kernel (k, k), got {kh}x{kw}")
-    if bias is not None and tuple(bias.shape) != (c_out,):
-        raise ValueError(f"bias: expected shape ({c_out},), got {tuple(bias.shape)}")
+    if bias is not None:
+        check_shape(bias, [c_out], "bias")
     if not isinstance(dilation, int) or dilation < 1:
         raise ValueError(f"dilation: expected an int >= 1, got {dilation!r}")
     half = dilation * (kh // 2)

@@ -25,14 +25,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .geometry import check_shape
+
 __all__ = ["SparseConv2d", "SparseConvBlock", "SparseSequential", "sparse_conv2d"]
 
 
 def _check_pair(x: Tensor, mask: Tensor) -> None:
-    if not isinstance(x, Tensor) or x.dim() != 4:
-        raise ValueError(f"x: expected a (B, C, H, W) tensor, got {getattr(x, 'shape', type(x).__name__)}")
-    if not isinstance(mask, Tensor) or mask.dim() != 4 or mask.shape[1] != 1:
-        raise ValueError(f"mask: expected a (B, 1, H, W) tensor, got {getattr(mask, 'shape', type(mask).__name__)}")
+    check_shape(x, ["B", "C", "H", "W"], "x")
+    check_shape(mask, ["B", 1, "H", "W"], "mask")
     if mask.shape[0] != x.shape[0] or mask.shape[2:] != x.shape[2:]:
         raise ValueError(f"mask: expected shape ({x.shape[0]}, 1, {x.shape[2]}, {x.shape[3]}) to match x, "
                          f"got {tuple(mask.shape)}")

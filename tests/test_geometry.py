@@ -100,6 +100,8 @@ def test_backproject_and_project_gradcheck():
         (lambda: g.project(torch.ones(1, 2, 3, 3), _K()), r"points: expected shape \(B, 3, H, W\)"),
         (lambda: g.project(np.ones((1, 3, 3, 3)), _K()), r"points: expected a torch.Tensor"),
         (lambda: g.transform_points(torch.eye(4)[None], torch.ones(2, 3, 1, 1)), r"T has batch size 1 but points has 2"),
+        (lambda: g.check_shape(torch.ones(3), [2], "bias"), r"bias: expected shape \(2,\), got \(3,\)"),
+        (lambda: g.check_shape([1.0], ["N"], "bias"), r"bias: expected a torch.Tensor of shape \(N,\), got list"),
     ],
 )
 def test_shape_errors_name_the_argument(call, match):

@@ -228,10 +228,17 @@ def test_validation():
         SelfDeco(min_depth=5.0, max_depth=1.0)
     model = SelfDeco("2es-1d", "resnet18", width=0.125)
     rgb, sparse = _inputs(1, 32, 32)
-    with pytest.raises(ValueError, match="rgb"):
+    with pytest.raises(ValueError, match=r"rgb: expected shape \(B, 3, H, W\), got \(1, 2, 32, 32\)"):
         model(rgb[:, :2], sparse)
-    with pytest.raises(ValueError, match="sparse"):
+    with pytest.raises(ValueError, match=r"sparse: expected shape \(1, 1, 32, 32\) to match rgb, got \(1, 1, 16, 32\)"):
         model(rgb, sparse[:, :, :16])
+    with pytest.raises(ValueError, match=r"sparse: expected a torch.Tensor of shape \(B, 1, H, W\), got ndarray"):
+        model(rgb, sparse.numpy())
+    with pytest.raises(ValueError, match="prior: this model has no prior"):
+        model(rgb, sparse, torch.zeros(1, 2, 32, 32))
+    with_prior = SelfDeco("2es-1d", "resnet18", width=0.125, prior="linear")
+    with pytest.raises(ValueError, match=r"prior \(fill, mask\): expected shape \(1, 2, 32, 32\), got \(1, 1, 32, 32\)"):
+        with_prior(rgb, sparse, torch.zeros(1, 1, 32, 32))
 
 
 def test_init_depth_starts_the_output_near_that_depth():

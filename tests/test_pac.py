@@ -240,13 +240,19 @@ def test_input_validation():
     x, guide, weight, bias = _inputs(1, 2, 2, 2, 5, 5, 3)
     with pytest.raises(ValueError, match="guide"):
         pac_conv2d(x, guide[:, :, :4], weight, bias)
+    with pytest.raises(ValueError, match=r"guide: expected shape \(B, Cg, H, W\), got \(2, 5, 5\)"):
+        pac_conv2d(x, guide[0], weight, bias)
+    with pytest.raises(ValueError, match=r"x: expected a torch.Tensor of shape \(B, Cin, H, W\), got list"):
+        pac_conv2d([x], guide, weight, bias)
+    with pytest.raises(ValueError, match=r"weight: expected shape \(Cout, Cin, k, k\), got \(2, 2, 3\)"):
+        pac_conv2d(x, guide, weight[..., 0], bias)
     with pytest.raises(ValueError, match="weight"):
         pac_conv2d(x, guide, weight[:, :1], bias)
     with pytest.raises(ValueError, match="odd"):
         pac_conv2d(x, guide, torch.randn(2, 2, 2, 2, dtype=DT), bias)
     with pytest.raises(ValueError, match="padding"):
         pac_conv2d(x, guide, weight, bias, padding=2)
-    with pytest.raises(ValueError, match="bias"):
+    with pytest.raises(ValueError, match=r"bias: expected shape \(2,\), got \(1,\)"):
         pac_conv2d(x, guide, weight, bias[:1])
     with pytest.raises(ValueError, match="dtype"):
         pac_conv2d(x, guide.float(), weight, bias)

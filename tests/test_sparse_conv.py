@@ -109,11 +109,13 @@ def test_block_activation_and_functional_form():
 def test_input_validation():
     x, mask = _sparse()
     conv = SparseConv2d(3, 4, 3)
-    with pytest.raises(ValueError, match="mask"):
+    with pytest.raises(ValueError, match=r"mask: expected shape \(B, 1, H, W\), got \(2, 3, "):
         conv(x, mask.expand(-1, 3, -1, -1))
-    with pytest.raises(ValueError, match="mask"):
+    with pytest.raises(ValueError, match=r"mask: expected shape \(2, 1, .*\) to match x"):
         conv(x, mask[:, :, :5])
-    with pytest.raises(ValueError, match="x"):
+    with pytest.raises(ValueError, match=r"x: expected shape \(B, C, H, W\), got \(3, "):
         conv(x[0], mask)
+    with pytest.raises(ValueError, match=r"mask: expected a torch.Tensor of shape \(B, 1, H, W\), got ndarray"):
+        conv(x, mask.numpy())
     with pytest.raises(ValueError, match="kernel_size"):
         SparseConv2d(3, 4, 0)
