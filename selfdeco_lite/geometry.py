@@ -78,6 +78,9 @@ def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32, devi
         (3, H, W): rows ``u`` (column index), ``v`` (row index) and ``1``.
 
     Convention: the centre of the top-left pixel is ``(0, 0)``.
+
+    >>> pixel_grid(2, 3).shape
+    torch.Size([3, 2, 3])
     """
     v, u = torch.meshgrid(
         torch.arange(height, dtype=dtype, device=device),
@@ -100,6 +103,9 @@ def backproject(depth: Tensor, K: Tensor) -> Tensor:
         (B, 3, H, W) points ``(x, y, z)`` in the camera frame, metres.
 
     Convention: pixel centres at integer coordinates, OpenCV camera frame.
+
+    >>> backproject(torch.ones(2, 1, 4, 5), torch.eye(3).expand(2, 3, 3)).shape
+    torch.Size([2, 3, 4, 5])
     """
     check_shape(depth, ["B", 1, "H", "W"], "depth")
     check_shape(K, ["B", 3, 3], "K")
@@ -123,6 +129,9 @@ def project(points: Tensor, K: Tensor, eps: float = 1e-6) -> Tensor:
 
     Returns:
         (B, 2, H, W) pixel coordinates ``(u, v)``.
+
+    >>> project(torch.ones(2, 3, 4, 5), torch.eye(3).expand(2, 3, 3)).shape
+    torch.Size([2, 2, 4, 5])
     """
     check_shape(points, ["B", 3, "H", "W"], "points")
     check_shape(K, ["B", 3, 3], "K")
@@ -142,6 +151,9 @@ def transform_points(T: Tensor, points: Tensor) -> Tensor:
 
     Returns:
         (B, 3, H, W) points in frame ``a``.
+
+    >>> transform_points(torch.eye(4)[None], torch.ones(1, 3, 4, 5)).shape
+    torch.Size([1, 3, 4, 5])
     """
     check_shape(T, ["B", 4, 4], "T")
     check_shape(points, ["B", 3, "H", "W"], "points")
@@ -169,6 +181,9 @@ def inverse_pose(T: Tensor) -> Tensor:
 
     Returns:
         (..., 4, 4) inverses.
+
+    >>> inverse_pose(torch.eye(4).expand(2, 7, 4, 4)).shape
+    torch.Size([2, 7, 4, 4])
     """
     _check_pose(T, "T")
     R = T[..., :3, :3]

@@ -86,6 +86,9 @@ def ssim(x: Tensor, y: Tensor) -> Tensor:
 
     Returns:
         (B, C, H, W) SSIM index map in about [-1, 1] (1 = identical neighbourhoods).
+
+    >>> ssim(torch.zeros(2, 3, 4, 5), torch.zeros(2, 3, 4, 5)).shape
+    torch.Size([2, 3, 4, 5])
     """
     _check_same(x, y, "x", "y")
     if min(x.shape[-2:]) < 2:
@@ -126,6 +129,9 @@ def photometric(x: Tensor, y: Tensor, alpha: float = 0.85) -> Tensor:
 
     Returns:
         (B, 1, H, W) error, 0 for identical images.
+
+    >>> photometric(torch.zeros(2, 3, 4, 5), torch.ones(2, 3, 4, 5)).shape
+    torch.Size([2, 1, 4, 5])
     """
     _check_same(x, y, "x", "y")
     if not 0.0 <= alpha <= 1.0:
@@ -235,6 +241,10 @@ def min_reprojection(
 
     Returns:
         :class:`Reprojection` ``(loss, mask, source)``, each (B, 1, H, W).
+
+    >>> rep = min_reprojection(torch.zeros(2, 3, 4, 5), identity_errors=torch.ones(2, 3, 4, 5))
+    >>> rep.loss.shape, rep.mask.shape, rep.source.shape
+    (torch.Size([2, 1, 4, 5]), torch.Size([2, 1, 4, 5]), torch.Size([2, 1, 4, 5]))
     """
     if reduce not in ("min", "mean"):
         raise ValueError(f"reduce: expected 'min' or 'mean', got {reduce!r}")
@@ -280,6 +290,9 @@ def sparse_depth_loss(depth: Tensor, sparse: Tensor, reduction: str = "sum") -> 
 
     Returns:
         0-dim tensor.
+
+    >>> sparse_depth_loss(torch.ones(2, 1, 4, 5), torch.zeros(2, 1, 4, 5)).shape
+    torch.Size([])
     """
     check_shape(depth, ["B", 1, "H", "W"], "depth")
     check_shape(sparse, ["B", 1, "H", "W"], "sparse")
@@ -311,6 +324,9 @@ def smoothness(inv_depth: Tensor, image: Tensor) -> Tensor:
 
     Returns:
         0-dim tensor; 0 for a constant inverse depth.
+
+    >>> smoothness(torch.ones(2, 1, 4, 5), torch.zeros(2, 3, 4, 5)).shape
+    torch.Size([])
     """
     check_shape(inv_depth, ["B", 1, "H", "W"], "inv_depth")
     check_shape(image, ["B", "C", "H", "W"], "image")

@@ -57,6 +57,10 @@ def sparse_conv2d(x: Tensor, mask: Tensor, weight: Tensor, bias: Tensor | None =
 
     Returns:
         ``(y, mask_out)``: (B, Cout, Ho, Wo) and (B, 1, Ho, Wo).
+
+    >>> y, m = sparse_conv2d(torch.ones(2, 3, 5, 7), torch.ones(2, 1, 5, 7), torch.ones(4, 3, 3, 3), stride=2)
+    >>> y.shape, m.shape
+    (torch.Size([2, 4, 3, 4]), torch.Size([2, 1, 3, 4]))
     """
     _check_pair(x, mask)
     k = weight.shape[-1]
@@ -95,6 +99,10 @@ class SparseConv2d(nn.Module):
         bias: learn ``b`` (added after the normalisation).
 
     ``weight`` (out_ch, in_ch, k, k) and ``bias`` (out_ch,) are initialised like ``nn.Conv2d``.
+
+    >>> y, m = SparseConv2d(3, 8, 3)(torch.ones(2, 3, 5, 7), torch.ones(2, 1, 5, 7))
+    >>> y.shape, m.shape
+    (torch.Size([2, 8, 5, 7]), torch.Size([2, 1, 5, 7]))
     """
 
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int, stride: int = 1, normalize: bool = False,
@@ -127,6 +135,9 @@ class SparseConvBlock(nn.Module):
     No batch normalisation: its statistics would mix observed and unobserved pixels (whose values the
     next sparse convolution ignores anyway). ``activation`` is ``"relu"``, ``"leaky_relu"`` (0.2) or
     ``"none"``.
+
+    >>> SparseConvBlock(1, 4, stride=2)(torch.ones(1, 1, 6, 8), torch.ones(1, 1, 6, 8))[0].shape
+    torch.Size([1, 4, 3, 4])
     """
 
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 3, stride: int = 1, normalize: bool = False,
@@ -144,7 +155,12 @@ class SparseConvBlock(nn.Module):
 
 
 class SparseSequential(nn.Sequential):
-    """A stack of sparse layers: threads ``(x, mask)`` through every module in order."""
+    """A stack of sparse layers: threads ``(x, mask)`` through every module in order.
+
+    >>> stack = SparseSequential(SparseConvBlock(1, 4, stride=2), SparseConvBlock(4, 8, stride=2))
+    >>> [t.shape for t in stack(torch.ones(1, 1, 8, 8), torch.ones(1, 1, 8, 8))]
+    [torch.Size([1, 8, 2, 2]), torch.Size([1, 1, 2, 2])]
+    """
 
     def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:  # type: ignore[override]
         for layer in self:

@@ -52,6 +52,9 @@ def pixels_to_grid(uv: Tensor, height: int, width: int, align_corners: bool = AL
         (B, H', W', 2) grid, last axis ``(x_n, y_n)``.
 
     Convention: pixel centres at integer coordinates, top-left centre ``(0, 0)``.
+
+    >>> pixels_to_grid(torch.zeros(2, 2, 4, 5), height=8, width=10).shape
+    torch.Size([2, 4, 5, 2])
     """
     check_shape(uv, ["B", 2, "H", "W"], "uv")
     if align_corners and (height < 2 or width < 2):
@@ -112,6 +115,14 @@ def inverse_warp(src: Tensor, depth_t: Tensor, T_s_t: Tensor, K: Tensor) -> tupl
 
     Convention: pixel centres at integer coordinates; ``F.grid_sample(align_corners=True)`` with the
     matching ``2u/(W-1) - 1`` normalisation (:func:`pixels_to_grid`).
+
+    >>> src, depth = torch.zeros(2, 3, 4, 5), torch.ones(2, 1, 4, 5)
+    >>> T, K = torch.eye(4).expand(2, 4, 4), torch.tensor([[4.0, 0, 2], [0, 4, 1.5], [0, 0, 1]]).expand(2, 3, 3)
+    >>> warped, valid = inverse_warp(src, depth, T, K)
+    >>> warped.shape
+    torch.Size([2, 3, 4, 5])
+    >>> valid.shape, valid.dtype
+    (torch.Size([2, 1, 4, 5]), torch.bool)
     """
     _check_inputs(src, depth_t, T_s_t, K)
     h, w = src.shape[-2:]
