@@ -144,8 +144,8 @@ def linear_fill(sparse: np.ndarray) -> np.ndarray:
     with ``beta`` the barycentric coordinates of ``x`` in the Delaunay triangle that contains it.
     Pixels outside the convex hull of the measurements (and every pixel when fewer than three
     non-collinear points exist) take the :func:`nearest_fill` value. Measured pixels keep their value
-    (up to float32 rounding). Interpolation is in depth, not inverse depth (measured on the real indoor
-    validation frames: RMSE 0.126 vs 0.130 m for inverse depth, nearest fill 0.145 m).
+    (up to float32 rounding). Interpolation is in depth, not inverse depth, which was the more accurate
+    of the two on the real indoor validation frames (``benchmarks/README.md``).
 
     Args:
         sparse: (H, W) depth in metres, 0 = no measurement; at least one measured pixel.
@@ -154,7 +154,7 @@ def linear_fill(sparse: np.ndarray) -> np.ndarray:
         (H, W) float32 dense depth in metres.
 
     Convention: pixel centres at integer ``(u, v)``. Uses matplotlib's triangulation (Qhull) and
-    triangle finder; about 12 ms for 500 points at 270x180 on one core.
+    triangle finder (its speed is in ``benchmarks/README.md``).
     """
     return _linear_and_hull(_check_sparse(sparse))[0]
 

@@ -175,10 +175,10 @@ def _detect_sift(img: np.ndarray, max_keypoints: int, contrast_threshold: float 
     """SIFT (Lowe 2004); 128-D float descriptors; scores = DoG response.
 
     ``contrast_threshold`` is a quarter of OpenCV's 0.04: on small, smooth indoor images the default
-    keeps only a few dozen keypoints (35 per 320x240 synthetic frame, about 900 with 0.01). ``precise_upscale`` is
+    keeps only a few dozen keypoints (counts in ``benchmarks/README.md``). ``precise_upscale`` is
     OpenCV's ``enable_precise_upscale``: it maps the doubled first octave through pixel centres (a
-    quarter-pixel shift of every keypoint, shared by both images, so poses barely change: on the
-    synthetic sequences it was slightly worse, with fewer keypoints, and stays off as in OpenCV).
+    quarter-pixel shift of every keypoint, shared by both images, so poses barely change); it did not
+    help on the synthetic sequences and stays off, as in OpenCV.
     """
     sift = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=contrast_threshold,
                            enable_precise_upscale=precise_upscale)
@@ -321,8 +321,7 @@ def load_xfeat(weights: str | os.PathLike | None = None, device: str | torch.dev
 XFEAT_MIN_SIZE = 640
 """Images whose long side is below this many pixels (VGA, the size XFeat is made for) are enlarged by
 an integer factor for XFeat, the nearest integer to ``640 / long side``: x4 at 160x120, x2 at 320x240 and
-at 270x180 (on the synthetic sequences this halves the median translation error at 320x240 and cuts it
-by a fifth at 160x120; on the real 270x180 HoloLens frames x2 is as accurate as x3 at half the time)."""
+at 270x180. Enlarging small images makes the poses more accurate (``benchmarks/README.md``)."""
 
 
 def _xfeat_upscale(h: int, w: int, upscale: float | None) -> float:
@@ -584,8 +583,7 @@ def _knn_exact(query: np.ndarray, train: np.ndarray, binary: bool, k: int,
     :func:`_knn`, and with ``back`` the nearest ``query`` row of every ``train`` row (else ``None``).
 
     Float descriptors: ``d^2 = |a|^2 + |b|^2 - 2 a.b`` from one torch matrix product and ``topk``
-    (a few ms for 1024 x 1024 XFeat descriptors, both directions from the same matrix); binary:
-    OpenCV's brute-force Hamming matcher.
+    (both directions from the same matrix); binary: OpenCV's brute-force Hamming matcher.
     """
     n, m = len(query), len(train)
     idx = np.full((n, k), -1, dtype=np.int64)
@@ -625,7 +623,8 @@ def match_features(f1: Features, f2: Features, ratio: float | None = DEFAULT_RAT
         mutual: also require mutual nearest neighbours.
         trees, checks: FLANN KD-tree count and leaves visited per query (accuracy / speed).
         exact: exact nearest neighbours by brute force instead of FLANN (:func:`_knn_exact`); for
-            a thousand XFeat descriptors per image it is faster than FLANN as well as exact.
+            a thousand XFeat descriptors per image it is faster than FLANN as well as exact
+            (``benchmarks/README.md``).
         seed: seed of FLANN's randomness (unused with ``exact``), chosen by the caller, e.g.
             :mod:`selfdeco_lite.pose` from its own ``seed`` option.
 

@@ -40,11 +40,9 @@ __all__ = [
 ]
 
 AUTOMASK_TOL = 2e-4
-"""The auto-mask's default tie tolerance, chosen by measurement: with gt depth and PnP poses, on 12 real
-indoor and 12 synthetic training targets, the fraction of pixels kept was 0.909 / 0.946 at 0, 0.908 /
-0.945 at 1e-5, 0.907 / 0.942 at 1e-4, 0.887 / 0.878 at 1e-3 (the earlier default: 2 and 7 points of
-pixels lost) and 0.852 / 0.771 at 3e-3. 2e-4 keeps twice the float32 round-off of an identity warp
-(~1e-4 at 320x240), so a static camera is still masked, and loses almost nothing else."""
+"""The auto-mask's default tie tolerance: twice the float32 round-off of an identity warp (~1e-4), so a
+static camera is still masked, while on real and synthetic training targets it masks almost nothing
+else (the measurement is in ``benchmarks/README.md``)."""
 
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
@@ -64,8 +62,8 @@ def box_mean3(t: Tensor) -> Tensor:
     """3x3 box mean without padding: (..., H, W) -> (..., H-2, W-2), ``out[i, j] = mean(t[i:i+3, j:j+3])``.
 
     The same numbers as ``F.avg_pool2d(t, 3, stride=1)`` up to rounding, computed separably (three
-    shifted row sums, then three column sums): on CPU about 3x faster forward+backward, because
-    ``avg_pool2d``'s CPU backward is slow (it was a quarter of a training step's time).
+    shifted row sums, then three column sums), because ``avg_pool2d``'s backward is slow on CPU
+    (the speed-up is in ``benchmarks/README.md``).
     """
     rows = t[..., :, :-2] + t[..., :, 1:-1] + t[..., :, 2:]
     return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
@@ -217,9 +215,8 @@ def min_reprojection(
     better than every unwarped (identity) source, by more than ``tau = tie_tol``:
     ``min_warped < min_identity - tie_tol``. **Tie rule:** a tie (equal up to ``tie_tol``) counts as
     "not better", so the pixel is masked out -- e.g. two identical frames, a static camera (an identity
-    pose reproduces the unwarped source up to float round-off, which reaches ~1e-4 at 320x240 in
-    float32; hence the default :data:`AUTOMASK_TOL` = 2e-4, measured to mask almost nothing else),
-    or a uniform region that looks the same warped or not. This is deterministic (Monodepth2 adds
+    pose reproduces the unwarped source up to float round-off, ~1e-4 in float32; hence the default
+    :data:`AUTOMASK_TOL` = 2e-4), or a uniform region that looks the same warped or not. This is deterministic (Monodepth2 adds
     ``randn * 1e-5`` to the identity errors instead, which keeps a random half of the ties).
 
     Inputs are either lists of S tensors (B, 1, H, W) (one per source) or stacked (B, S, H, W) or

@@ -122,9 +122,8 @@ KERNEL_FLOOR = 1e-20
 
 Guidance features that differ a lot (``174.7 < ||f_i - f_j||^2 < 207`` in float32, common for
 untrained or unnormalised features; above that ``exp`` gives exactly 0) give *subnormal* kernel values
-(< 1.2e-38), and CPU matrix products with subnormal operands are 10x slower or worse (measured: one
-256-channel 8x10 PAC of the network 28 ms instead of 2.4 ms, the whole 2es-1dp forward 189 ms instead
-of 88 ms). A neighbour weighted by less than 1e-20 only matters where everything else in the window
+(< 1.2e-38), and CPU matrix products with subnormal operands are many times slower (the measured
+slow-down is in ``benchmarks/README.md``). A neighbour weighted by less than 1e-20 only matters where everything else in the window
 contributes less than ~1e-13 times as much (e.g. ``x = 0`` at every other tap); such an output changes
 by at most that neighbour's ``1e-20 |W x|``. The gradient is consistent (0 where the kernel is 0).
 ``U = K x`` can still be subnormal where features are tiny (``|x| < ~1e-18``, rare in practice).
@@ -170,9 +169,9 @@ def _taps_view(flat: Tensor, k: int, dilation: int, wp: int, start: int, m: int)
 
 
 def default_chunk(c_max: int, k: int, device: torch.device) -> int:
-    """Output columns per chunk: the (k*k, C, chunk) work buffers hold ~2^20 floats (4 MiB) on CPU (the
-    L2 size of the 2-core Xeon it was tuned on; 2^19-2^21 time within 5 %) and ~2^24 on GPU (few
-    kernel launches, still bounded memory)."""
+    """Output columns per chunk: the (k*k, C, chunk) work buffers hold ~2^20 floats (4 MiB, an L2 cache)
+    on CPU and ~2^24 on GPU (few kernel launches, still bounded memory); how the CPU budget was tuned is
+    in ``benchmarks/README.md``."""
     budget = 2 ** 24 if device.type == "cuda" else 2 ** 20
     return max(256, budget // (k * k * c_max))
 
@@ -333,14 +332,14 @@ def pac_conv2d(x: Tensor, guide: Tensor, weight: Tensor, bias: Tensor | None = N
         dilation: spacing of the taps.
         padding: ``0 <= padding <= dilation * (k // 2)``; default ``dilation * (k // 2)`` keeps ``(H, W)``.
 
+        chunk: output columns per chunk (default :func:`default_chunk`); changes speed, not results.
+
     Returns:
         (B, Cout, Ho, Wo) with ``Ho = H + 2 padding - dilation (k - 1)``.
 
-        chunk: output columns per chunk (default :func:`default_chunk`); changes speed, not results.
-
     Under autocast (AMP) the inputs are cast to float32 and the PAC runs in float32. Kernel values below
-    :data:`KERNEL_FLOOR` (1e-20) count as 0, which keeps subnormal kernel values (10x slower matrix
-    products on CPU) out of the computation.
+    :data:`KERNEL_FLOOR` (1e-20) count as 0, which keeps subnormal kernel values (slow matrix products
+    on CPU) out of the computation.
 
     Memory: forward keeps zero-padded copies of ``x`` and ``guide`` and the k*k single-channel kernel
     maps; the work buffers hold ``k*k*Cin*chunk`` values (two in backward) plus one guide-sized buffer,

@@ -89,7 +89,7 @@ class SynthConfig:
     supersample: int = 2
     n_boxes: int = 4
     moving_object: bool = True
-    motion_speed: float = 2.0  # time scale of the camera motion: median ~8 cm (1-17) and ~4 deg (1.5-7) per frame
+    motion_speed: float = 2.0  # time scale of the camera motion (see make_world)
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
 
@@ -411,9 +411,9 @@ class _Trajectory:
 def make_world(seed: int, n_boxes: int = 4, moving_object: bool = True, motion_speed: float = 2.0):
     """The scene and the camera trajectory of :func:`generate_sequence` with this seed.
 
-    ``motion_speed`` scales the camera's time (2.0: a median of about 8 cm (1-17 cm) and 4 degrees
-    (1.5-7) between frames at 10 fps, measured over seeds 0-5, i.e. handheld video subsampled as the paper
-    subsamples NYUv2; the moving object keeps its own speed).
+    ``motion_speed`` scales the camera's time (2.0: a few centimetres and degrees between frames at
+    10 fps, like handheld video subsampled as the paper subsamples NYUv2, see ``benchmarks/README.md``;
+    the moving object keeps its own speed).
 
     Returns:
         ``(scene, trajectory)`` where ``trajectory(time_s) -> (4, 4) T_world_cam`` is defined at any

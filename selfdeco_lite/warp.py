@@ -98,7 +98,7 @@ def inverse_warp(src: Tensor, depth_t: Tensor, T_s_t: Tensor, K: Tensor) -> tupl
     Bilinear sampling with zeros outside the source image. Differentiable with respect to ``depth_t``
     (and ``src``, ``T_s_t``). An identity pose returns ``src`` for any positive depth, up to the round-off
     of the coordinates: about 1e-12 in float64; in float32 the coordinates are off by ~1e-5 px, which
-    moves intensities by ~1e-5 (2.4e-5 measured at 320x240).
+    moves intensities by about as much (the measured value is in ``benchmarks/README.md``).
 
     Args:
         src: (B, C, H, W) source image (C = 3 for RGB; any C works, e.g. a depth map).
