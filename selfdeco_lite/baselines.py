@@ -1,4 +1,5 @@
 """Classical depth completion: the rows every learned model must beat. CPU only, any image size.
+Notebook: 08_evaluation_nyuv2_kitti.
 
 * :func:`nearest_fill` -- every pixel takes the depth of the nearest measured pixel (a Voronoi fill).
 * :func:`linear_fill` -- piecewise-linear interpolation over the Delaunay triangulation of the measured

@@ -1,4 +1,5 @@
 """Camera geometry: pinhole back-projection and projection, poses, intrinsics, LiDAR -> sparse depth.
+Notebook: 01_lidar_projection.
 
 Conventions (see ``docs/conventions.md``):
 

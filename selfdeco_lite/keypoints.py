@@ -1,4 +1,5 @@
 """Keypoints and descriptors (SIFT, ORB, XFeat, R2D2) behind one interface, and FLANN matching.
+Notebook: 02_keypoints_pnp_ransac.
 
 SelfDeco estimates the pose between adjacent frames from learned keypoints (R2D2), FLANN matching and
 PnP-RANSAC on the target frame's sparse depth (:mod:`selfdeco_lite.pose`). This module is the first

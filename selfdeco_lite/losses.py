@@ -1,4 +1,5 @@
 """The self-supervised losses of SelfDeco (Choi et al., ICRA 2021, Sec. III-B), after Monodepth2.
+Notebook: 04_photometric_losses.
 
 .. math:: L_{tot} = L_{photo} + \\lambda_d L_{depth} + \\lambda_s L_{smooth}, \\qquad \\lambda_d = 0.001, \\; \\lambda_s = 0.1
 

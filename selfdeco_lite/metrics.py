@@ -1,4 +1,5 @@
 """Depth-completion metrics: one image at a time, averaged per image, reported in the benchmark's units.
+Notebook: 08_evaluation_nyuv2_kitti.
 
 For one image with prediction ``p`` and ground truth ``g`` (metres) over the valid pixels ``V``
 (``g > 0``, finite, optionally ``min_depth <= g <= max_depth``), ``n = |V|``:

@@ -1,4 +1,5 @@
 """The SelfDeco depth-completion network and its ablation variants (Choi et al. 2021, Sec. III-B).
+Notebook: 06_pac_fusion.
 
 Three parts (paper Fig. 4):
 

@@ -1,4 +1,5 @@
 """Pixel-adaptive convolution (PAC, Su et al. CVPR 2019), fast and lean on CPU and GPU.
+Notebook: 06_pac_fusion.
 
 A PAC multiplies a spatially invariant filter ``W`` with a kernel ``K`` computed from guidance features
 ``f`` (here: image features), so that neighbours that look different in the image contribute less::

@@ -1,4 +1,5 @@
 """Sparse convolutions for sparse depth: convolve only observed pixels and propagate the mask.
+Notebook: 05_sparse_convolutions.
 
 A sparse convolution takes features ``x`` and a binary observation mask ``m`` (1 = observed) and
 convolves the *masked* features; the output mask is the max-pooled input mask (an output pixel is

@@ -1,4 +1,5 @@
 """Tiny synthetic indoor sequences with exact ground truth, rendered by NumPy ray casting.
+Notebook: 01_lidar_projection.
 
 A room (textured walls and floor, a **textureless ceiling**), textured furniture boxes and one
 **moving object** (an upright textured cylinder: the "moving person"), lit by a fixed point light with

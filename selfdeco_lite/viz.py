@@ -1,4 +1,5 @@
 """Colormaps and figures. Every function returns a ``matplotlib.figure.Figure`` and never shows it.
+Notebook: used by every notebook.
 
 Depth is drawn with ``turbo`` on a shared range (so panels are comparable); pixels without a value
 are grey.

@@ -1,4 +1,5 @@
 """Differentiable inverse warping: synthesise the target view from a source view through depth and pose.
+Notebook: 03_differentiable_warping.
 
 .. math:: I'_t(x) = I_s\\langle \\pi(K \\, T_{s\\leftarrow t} \\, D_t(x) K^{-1} x_h) \\rangle
 
