@@ -16,13 +16,14 @@ K (3, 3)) -> depth (H, W) m`` that :mod:`selfdeco_lite.evaluate` runs exactly li
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import cv2
 import numpy as np
 
-__all__ = ["DIAMOND_KERNEL_5", "nearest_fill", "linear_fill", "fill", "prior_maps", "FILLS", "ip_basic", "Baseline", "make_baseline", "BASELINES"]
+__all__ = ["DIAMOND_KERNEL_5", "nearest_fill", "linear_fill", "fill", "prior_maps", "FILLS", "ip_basic", "Baseline",
+           "make_baseline", "BASELINES"]
 
 DIAMOND_KERNEL_5 = np.array(
     [[0, 0, 1, 0, 0],

@@ -11,7 +11,7 @@ Conventions (see ``docs/conventions.md``):
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -259,13 +259,15 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
         raise ValueError(f"R: expected (..., 3, 3), got {tuple(R.shape)}")
     m = R.reshape(-1, 3, 3)
     m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    s01, s02, s12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]  # symmetric parts
+    d10, d02, d21 = m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] - m[:, 2, 0], m[:, 2, 1] - m[:, 1, 2]  # antisymmetric
     # Four candidate (unnormalised) quaternions, each well conditioned when its pivot is large.
     cands = torch.stack(
         [
-            torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1], 1 + m00 + m11 + m22], -1),
-            torch.stack([1 + m00 - m11 - m22, m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 2, 1] - m[:, 1, 2]], -1),
-            torch.stack([m[:, 0, 1] + m[:, 1, 0], 1 - m00 + m11 - m22, m[:, 1, 2] + m[:, 2, 1], m[:, 0, 2] - m[:, 2, 0]], -1),
-            torch.stack([m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1 - m00 - m11 + m22, m[:, 1, 0] - m[:, 0, 1]], -1),
+            torch.stack([d21, d02, d10, 1 + m00 + m11 + m22], -1),
+            torch.stack([1 + m00 - m11 - m22, s01, s02, d21], -1),
+            torch.stack([s01, 1 - m00 + m11 - m22, s12, d02], -1),
+            torch.stack([s02, s12, 1 - m00 - m11 + m22, d10], -1),
         ],
         dim=1,
     )  # Nx4x4
@@ -293,7 +295,8 @@ def validate_intrinsics(K: np.ndarray | Tensor, name: str = "K", image_size: tup
     if not np.isfinite(k).all():
         raise ValueError(f"{name}: intrinsics contain NaN or inf")
     if not (np.allclose(k[:, 2], [0, 0, 1]) and np.allclose(k[:, 1, 0], 0)):
-        raise ValueError(f"{name}: not a pinhole matrix; expected rows [fx s cx], [0 fy cy], [0 0 1], got {k[0].tolist()}")
+        raise ValueError(f"{name}: not a pinhole matrix; expected rows [fx s cx], [0 fy cy], [0 0 1], "
+                         f"got {k[0].tolist()}")
     if (k[:, 0, 0] <= 0).any() or (k[:, 1, 1] <= 0).any():
         raise ValueError(f"{name}: focal lengths must be positive (pixels), got fx={k[:, 0, 0]}, fy={k[:, 1, 1]}")
     if image_size is not None:
@@ -304,6 +307,13 @@ def validate_intrinsics(K: np.ndarray | Tensor, name: str = "K", image_size: tup
                 f"{name}: principal point (cx={cx.tolist()}, cy={cy.tolist()}) lies outside a {w}x{h} image; "
                 "are these intrinsics for another image size?"
             )
+
+
+def _float_copy(K: Tensor | np.ndarray) -> Tensor | np.ndarray:
+    """A floating-point copy of ``K``: a tensor keeps its float dtype (integers become float64), arrays float64."""
+    if isinstance(K, Tensor):
+        return K.clone() if K.is_floating_point() else K.double()
+    return np.array(K, dtype=np.float64, copy=True)
 
 
 def resize_intrinsics(K: Tensor | np.ndarray, old_size: tuple[int, int], new_size: tuple[int, int]):
@@ -324,7 +334,7 @@ def resize_intrinsics(K: Tensor | np.ndarray, old_size: tuple[int, int], new_siz
     if min(h, w, h2, w2) <= 0:
         raise ValueError(f"resize_intrinsics: sizes must be positive, got {old_size} -> {new_size}")
     sx, sy = w2 / w, h2 / h
-    K2 = (K.clone() if K.is_floating_point() else K.double()) if isinstance(K, Tensor) else np.array(K, dtype=np.float64, copy=True)
+    K2 = _float_copy(K)
     K2[..., 0, 0] = K[..., 0, 0] * sx
     K2[..., 0, 1] = K[..., 0, 1] * sx
     K2[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
@@ -335,7 +345,7 @@ def resize_intrinsics(K: Tensor | np.ndarray, old_size: tuple[int, int], new_siz
 
 def crop_intrinsics(K: Tensor | np.ndarray, top: int, left: int):
     """Intrinsics after cropping ``image[top:, left:]``: ``c_x' = c_x - left``, ``c_y' = c_y - top``."""
-    K2 = (K.clone() if K.is_floating_point() else K.double()) if isinstance(K, Tensor) else np.array(K, dtype=np.float64, copy=True)
+    K2 = _float_copy(K)
     K2[..., 0, 2] = K[..., 0, 2] - left
     K2[..., 1, 2] = K[..., 1, 2] - top
     return K2

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .utils import IMAGENET_MEAN, IMAGENET_STD, image_to_tensor
-from .utils import sha256_file  # re-exported: ``keypoints.sha256_file`` keeps working (pretrained.py imports it)
+from .utils import sha256_file as sha256_file  # re-exported: pretrained.py imports it from here
 
 __all__ = [
     "METHODS",
@@ -111,7 +111,8 @@ def _features(kp: np.ndarray, scores: np.ndarray, desc: np.ndarray, binary: bool
     """Sort by score (stable, so ties keep detector order), keep the top ``max_keypoints``."""
     order = np.argsort(-scores, kind="stable")[:max_keypoints]
     dt = np.uint8 if binary else np.float32
-    return Features(np.ascontiguousarray(kp[order], dtype=np.float32), np.ascontiguousarray(scores[order], dtype=np.float32),
+    return Features(np.ascontiguousarray(kp[order], dtype=np.float32),
+                    np.ascontiguousarray(scores[order], dtype=np.float32),
                     np.ascontiguousarray(desc[order], dtype=dt), binary)
 
 
@@ -187,7 +188,8 @@ def _detect_sift(img: np.ndarray, max_keypoints: int, contrast_threshold: float 
     return _cv_keypoints(kps, desc, False, 128, max_keypoints)
 
 
-def _detect_orb(img: np.ndarray, max_keypoints: int, fast_threshold: int = 10, patch_size: int | None = None) -> Features:
+def _detect_orb(img: np.ndarray, max_keypoints: int, fast_threshold: int = 10,
+                patch_size: int | None = None) -> Features:
     """ORB (Rublee et al. 2011): FAST corners ranked by Harris score, 256-bit rBRIEF descriptors.
 
     ``patch_size`` is also the border left out (``edgeThreshold``); ``None`` takes OpenCV's 31 from a
@@ -280,8 +282,8 @@ def find_xfeat_weights() -> Path:
 def _verify_sha256(path: Path, expected: str, what: str, fix: str) -> None:
     got = sha256_file(path)
     if got != expected:
-        raise ValueError(f"{what}: checksum mismatch for {path}: sha256 {got}, expected {expected}; the file is corrupt "
-                         f"or not the expected release. {fix}")
+        raise ValueError(f"{what}: checksum mismatch for {path}: sha256 {got}, expected {expected}; "
+                         f"the file is corrupt or not the expected release. {fix}")
 
 
 def _load_xfeat_file(path: str, device: str, verify: bool):
@@ -599,7 +601,8 @@ def _knn_exact(query: np.ndarray, train: np.ndarray, binary: bool, k: int,
                 idx[i, j], dist[i, j] = mt.trainIdx, mt.distance
         rev = np.array([ms[0].trainIdx for ms in bf.knnMatch(train, query, k=1)], dtype=np.int64) if back else None
         return idx, dist, rev
-    a, b = torch.from_numpy(np.ascontiguousarray(query, np.float32)), torch.from_numpy(np.ascontiguousarray(train, np.float32))
+    a = torch.from_numpy(np.ascontiguousarray(query, np.float32))
+    b = torch.from_numpy(np.ascontiguousarray(train, np.float32))
     d2 = torch.addmm((a * a).sum(1, keepdim=True) + (b * b).sum(1)[None], a, b.T, beta=1.0, alpha=-2.0)
     val, ind = torch.topk(d2, kk, dim=1, largest=False, sorted=True)
     idx[:, :kk], dist[:, :kk] = ind.numpy(), val.clamp_min(0).sqrt().double().numpy()
@@ -640,7 +643,8 @@ def match_features(f1: Features, f2: Features, ratio: float | None = DEFAULT_RAT
     if ratio is not None and not 0 < ratio <= 1:
         raise ValueError(f"ratio: expected a value in (0, 1] or None, got {ratio}")
     if ratio is None and not mutual:
-        raise ValueError("match_features: ratio=None and mutual=False keep every nearest neighbour; pick at least one test")
+        raise ValueError("match_features: ratio=None and mutual=False keep every nearest neighbour; "
+                         "pick at least one test")
     if len(f1) == 0 or len(f2) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     back = None

@@ -1,7 +1,8 @@
 """The self-supervised losses of SelfDeco (Choi et al., ICRA 2021, Sec. III-B), after Monodepth2.
 Notebook: 04_photometric_losses.
 
-.. math:: L_{tot} = L_{photo} + \\lambda_d L_{depth} + \\lambda_s L_{smooth}, \\qquad \\lambda_d = 0.001, \\; \\lambda_s = 0.1
+.. math:: L_{tot} = L_{photo} + \\lambda_d L_{depth} + \\lambda_s L_{smooth},
+          \\qquad \\lambda_d = 0.001, \\; \\lambda_s = 0.1
 
 * :func:`ssim`, :func:`photometric` -- ``L_ph = alpha (1 - SSIM)/2 + (1 - alpha) |I_t - I'_t|`` (alpha = 0.85),
   Monodepth2's 3x3 box-window SSIM.
@@ -16,7 +17,8 @@ small tolerance (ties are masked out).
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -171,11 +173,13 @@ def _stack_errors(errors: Tensor | Sequence[Tensor], name: str) -> Tensor:
         check_shape(errors, ["B", "S", "H", "W"], name)
         return errors
     if not isinstance(errors, (list, tuple)) or len(errors) == 0:
-        raise ValueError(f"{name}: expected a non-empty list of (B, 1, H, W) tensors or a (B, S, H, W) tensor, got {errors!r:.80}")
+        raise ValueError(f"{name}: expected a non-empty list of (B, 1, H, W) tensors or a (B, S, H, W) tensor, "
+                         f"got {errors!r:.80}")
     for i, e in enumerate(errors):
         check_shape(e, ["B", 1, "H", "W"], f"{name}[{i}]")
         if e.shape != errors[0].shape:
-            raise ValueError(f"{name}[{i}]: expected shape {tuple(errors[0].shape)} like {name}[0], got {tuple(e.shape)}")
+            raise ValueError(f"{name}[{i}]: expected shape {tuple(errors[0].shape)} like {name}[0], "
+                             f"got {tuple(e.shape)}")
     return torch.cat(list(errors), dim=1)
 
 
@@ -217,8 +221,9 @@ def min_reprojection(
     ``min_warped < min_identity - tie_tol``. **Tie rule:** a tie (equal up to ``tie_tol``) counts as
     "not better", so the pixel is masked out -- e.g. two identical frames, a static camera (an identity
     pose reproduces the unwarped source up to float round-off, ~1e-4 in float32; hence the default
-    :data:`AUTOMASK_TOL` = 2e-4), or a uniform region that looks the same warped or not. This is deterministic (Monodepth2 adds
-    ``randn * 1e-5`` to the identity errors instead, which keeps a random half of the ties).
+    :data:`AUTOMASK_TOL` = 2e-4), or a uniform region that looks the same warped or not. This is
+    deterministic (Monodepth2 adds ``randn * 1e-5`` to the identity errors instead, which keeps a random
+    half of the ties).
 
     Inputs are either lists of S tensors (B, 1, H, W) (one per source) or stacked (B, S, H, W) or
     (B, S, 1, H, W) tensors. ``identity_errors`` may have a different number of sources.
@@ -254,7 +259,8 @@ def min_reprojection(
         ident = _stack_errors(identity_errors, "identity_errors")
         if ident.shape[0] != err.shape[0] or ident.shape[2:] != err.shape[2:]:
             raise ValueError(
-                f"identity_errors: expected (B, S', H, W) with B, H, W of warped_errors {tuple(err.shape)}, got {tuple(ident.shape)}"
+                f"identity_errors: expected (B, S', H, W) with B, H, W of warped_errors {tuple(err.shape)}, "
+                f"got {tuple(ident.shape)}"
             )
         ident_valid = _stack_valid(identity_valid, ident, "identity_valid")
         ident_best, ident_any, _ = _reduce(ident, ident_valid, reduce)
@@ -329,7 +335,8 @@ def smoothness(inv_depth: Tensor, image: Tensor) -> Tensor:
     check_shape(inv_depth, ["B", 1, "H", "W"], "inv_depth")
     check_shape(image, ["B", "C", "H", "W"], "image")
     if image.shape[0] != inv_depth.shape[0] or image.shape[-2:] != inv_depth.shape[-2:]:
-        raise ValueError(f"image: expected (B, C, H, W) matching inv_depth {tuple(inv_depth.shape)}, got {tuple(image.shape)}")
+        raise ValueError(f"image: expected (B, C, H, W) matching inv_depth {tuple(inv_depth.shape)}, "
+                         f"got {tuple(image.shape)}")
     if min(inv_depth.shape[-2:]) < 2:
         raise ValueError(f"smoothness: needs H, W >= 2, got {tuple(inv_depth.shape[-2:])}")
     d = inv_depth / (inv_depth.mean(dim=(2, 3), keepdim=True) + 1e-7)
@@ -347,23 +354,27 @@ def _check_total_inputs(target, sources, T_s_t, pose_valid, K, sparse, inv_depth
     check_shape(target, ["B", 3, "H", "W"], "target")
     b, _, h, w = target.shape
     if not isinstance(sources, (list, tuple)) or not isinstance(T_s_t, (list, tuple)) or len(sources) == 0:
-        raise ValueError(f"sources, T_s_t: expected non-empty lists, got {type(sources).__name__} and {type(T_s_t).__name__}")
+        raise ValueError(f"sources, T_s_t: expected non-empty lists, got {type(sources).__name__} "
+                         f"and {type(T_s_t).__name__}")
     if len(sources) != len(T_s_t):
         raise ValueError(f"T_s_t: expected one pose per source ({len(sources)}), got {len(T_s_t)}")
     for i, (s, T) in enumerate(zip(sources, T_s_t)):
         if not isinstance(s, Tensor) or s.shape != target.shape:
-            raise ValueError(f"sources[{i}]: expected the target's shape {tuple(target.shape)}, got {getattr(s, 'shape', s)}")
+            raise ValueError(f"sources[{i}]: expected the target's shape {tuple(target.shape)}, "
+                             f"got {getattr(s, 'shape', s)}")
         check_shape(T, [b, 4, 4], f"T_s_t[{i}]")
     if pose_valid is not None:
         check_shape(pose_valid, [b, len(sources)], "pose_valid")
     check_shape(K, [b, 3, 3], "K")
     check_shape(sparse, [b, 1, h, w], "sparse")
     if not isinstance(inv_depths, (list, tuple)) or len(inv_depths) == 0:
-        raise ValueError(f"inv_depths: expected a non-empty list of (B, 1, h, w) inverse depths, finest first, got {type(inv_depths).__name__}")
+        raise ValueError("inv_depths: expected a non-empty list of (B, 1, h, w) inverse depths, finest first, "
+                         f"got {type(inv_depths).__name__}")
     for i, d in enumerate(inv_depths):
         check_shape(d, [b, 1, "h", "w"], f"inv_depths[{i}]")
     if inv_depths[0].shape[-2:] != (h, w):
-        raise ValueError(f"inv_depths[0]: the finest scale must be the target's size {(h, w)}, got {tuple(inv_depths[0].shape[-2:])}")
+        raise ValueError(f"inv_depths[0]: the finest scale must be the target's size {(h, w)}, "
+                         f"got {tuple(inv_depths[0].shape[-2:])}")
     return b, len(sources)
 
 
@@ -452,7 +463,8 @@ def total_loss(
     photo_k, depth_k, smooth_k, total = [], [], [], target.new_zeros(())
     kept = target.new_zeros(())
     for k, inv in enumerate(inv_depths):
-        inv_full = inv if inv.shape[-2:] == (h, w) else F.interpolate(inv, size=(h, w), mode="bilinear", align_corners=False)
+        inv_full = inv if inv.shape[-2:] == (h, w) else F.interpolate(inv, size=(h, w), mode="bilinear",
+                                                                      align_corners=False)
         depth = 1.0 / inv_full.clamp(min=min_inv_depth)
         photo = target.new_zeros(())
         if lambda_p != 0:

@@ -23,13 +23,13 @@ in percent (unit systems ``"mm"`` and ``"m"``, :data:`UNITS`).
 
 from __future__ import annotations
 
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 import torch
 
-__all__ = ["METRIC_KEYS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "depth_metrics", "aggregate_metrics", "to_units",
-           "unit_labels"]
+__all__ = ["METRIC_KEYS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "depth_metrics",
+           "aggregate_metrics", "to_units", "unit_labels"]
 
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae", "abs_rel", "delta1", "delta2", "delta3")
 """The metrics of one image, in this order in tables and JSON."""

@@ -435,7 +435,8 @@ class SelfDeco(nn.Module):
         if prior is not None and prior not in FILLS:
             raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
         if not prior_bound > 0 or (outside_bound is not None and not outside_bound > 0):
-            raise ValueError(f"prior_bound, outside_bound: expected positive log-factors, got {prior_bound}, {outside_bound}")
+            raise ValueError(f"prior_bound, outside_bound: expected positive log-factors, "
+                             f"got {prior_bound}, {outside_bound}")
         if not prior_reach >= 0:
             raise ValueError(f"prior_reach: expected a fraction of the image diagonal >= 0, got {prior_reach}")
         self.variant, self.min_depth, self.max_depth, self.width = variant, float(min_depth), float(max_depth), width

@@ -124,11 +124,11 @@ KERNEL_FLOOR = 1e-20
 Guidance features that differ a lot (``174.7 < ||f_i - f_j||^2 < 207`` in float32, common for
 untrained or unnormalised features; above that ``exp`` gives exactly 0) give *subnormal* kernel values
 (< 1.2e-38), and CPU matrix products with subnormal operands are many times slower (the measured
-slow-down is in ``benchmarks/README.md``). A neighbour weighted by less than 1e-20 only matters where everything else in the window
-contributes less than ~1e-13 times as much (e.g. ``x = 0`` at every other tap); such an output changes
-by at most that neighbour's ``1e-20 |W x|``. The gradient is consistent (0 where the kernel is 0).
-``U = K x`` can still be subnormal where features are tiny (``|x| < ~1e-18``, rare in practice).
-:func:`pac_kernel` and :func:`pac_conv2d_unfold` keep the exact values (they are the references)."""
+slow-down is in ``benchmarks/README.md``). A neighbour weighted by less than 1e-20 only matters where
+everything else in the window contributes less than ~1e-13 times as much (e.g. ``x = 0`` at every other
+tap); such an output changes by at most that neighbour's ``1e-20 |W x|``. The gradient is consistent
+(0 where the kernel is 0). ``U = K x`` can still be subnormal where features are tiny (``|x| < ~1e-18``,
+rare in practice). :func:`pac_kernel` and :func:`pac_conv2d_unfold` keep the exact values (they are the references)."""
 
 
 def _flatten_padded(t: Tensor, padding: int, tail: int) -> Tensor:

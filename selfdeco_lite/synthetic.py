@@ -28,7 +28,8 @@ from .geometry import accumulate_sweeps, lidar_to_sparse_depth
 from .io import SequenceWriter, atomic_write
 
 __all__ = ["LidarConfig", "SynthConfig", "Scene", "SyntheticSequence", "default_T_cam_lidar",
-           "make_scene", "make_world", "generate_sequence", "write_synthetic", "write_synthetic_dataset", "intrinsics_for"]
+           "make_scene", "make_world", "generate_sequence", "write_synthetic", "write_synthetic_dataset",
+           "intrinsics_for"]
 
 _EPS = 1e-6
 CEILING_ID = 5  # material id of the textureless ceiling
@@ -205,7 +206,8 @@ class Scene:
                 lo = np.array([self.room_hi[0] - 0.05 - size[1], rng.uniform(-1.0, self.room_hi[1] - 1.5), 0.0])
                 size = size[[1, 0, 2]]
             else:
-                lo = np.array([rng.uniform(self.room_lo[0] + 0.8, self.room_hi[0] - 2.0), self.room_hi[1] - 0.05 - size[1], 0.0])
+                lo = np.array([rng.uniform(self.room_lo[0] + 0.8, self.room_hi[0] - 2.0),
+                               self.room_hi[1] - 0.05 - size[1], 0.0])
             self.boxes.append((lo, lo + size))
             self.material_names.append(f"box {i}")
             self.textures.append(_make_texture(rng, 256, "wood" if rng.random() < 0.5 else "wall"))
@@ -298,7 +300,8 @@ class Scene:
         for m in np.unique(hit.material):
             sel = hit.material == m
             tex = self.textures[m]
-            albedo[sel] = self.ceiling_albedo if tex is None else _sample_texture(tex, hit.s[sel], hit.u[sel], self.TEXELS_PER_M)
+            albedo[sel] = (self.ceiling_albedo if tex is None
+                           else _sample_texture(tex, hit.s[sel], hit.u[sel], self.TEXELS_PER_M))
         p = np.broadcast_to(o, d.shape) + hit.t[:, None] * d
         to_light = self.light - p
         dist = np.linalg.norm(to_light, axis=1, keepdims=True)
@@ -389,7 +392,8 @@ class _Trajectory:
     def __init__(self, rng: np.random.Generator, scene: Scene, speed: float = 1.0):
         self.speed = speed
         self.centre = np.array([0.0, scene.room_lo[1] + 1.3, rng.uniform(1.2, 1.5)])
-        self.pos_terms = [(rng.uniform(0.2, 0.4, 3) * [1.0, 0.8, 0.3], rng.uniform(0.08, 0.3, 3), rng.uniform(0, 2 * np.pi, 3))
+        self.pos_terms = [(rng.uniform(0.2, 0.4, 3) * [1.0, 0.8, 0.3], rng.uniform(0.08, 0.3, 3),
+                           rng.uniform(0, 2 * np.pi, 3))
                           for _ in range(2)]
         self.yaw = (np.radians(rng.uniform(25, 40)), rng.uniform(0.06, 0.12), rng.uniform(0, 2 * np.pi))
         self.pitch = (np.radians(rng.uniform(15, 25)), rng.uniform(0.08, 0.15), rng.uniform(0, 2 * np.pi))

@@ -88,7 +88,8 @@ def _check_inputs(src: Tensor, depth_t: Tensor, T_s_t: Tensor, K: Tensor) -> Non
     if min(src.shape[-2:]) < 2:
         raise ValueError(f"inverse_warp: images must be at least 2x2, got {tuple(src.shape[-2:])}")
     if not (src.is_floating_point() and depth_t.is_floating_point()) or src.dtype != depth_t.dtype:
-        raise ValueError(f"inverse_warp: src and depth_t must share a floating dtype, got {src.dtype} and {depth_t.dtype}")
+        raise ValueError(f"inverse_warp: src and depth_t must share a floating dtype, "
+                         f"got {src.dtype} and {depth_t.dtype}")
 
 
 def inverse_warp(src: Tensor, depth_t: Tensor, T_s_t: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:

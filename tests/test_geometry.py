@@ -99,7 +99,8 @@ def test_backproject_and_project_gradcheck():
         (lambda: g.backproject(torch.ones(2, 1, 3, 3), _K(3)), r"depth has batch size 2 but K has 3"),
         (lambda: g.project(torch.ones(1, 2, 3, 3), _K()), r"points: expected shape \(B, 3, H, W\)"),
         (lambda: g.project(np.ones((1, 3, 3, 3)), _K()), r"points: expected a torch.Tensor"),
-        (lambda: g.transform_points(torch.eye(4)[None], torch.ones(2, 3, 1, 1)), r"T has batch size 1 but points has 2"),
+        (lambda: g.transform_points(torch.eye(4)[None], torch.ones(2, 3, 1, 1)),
+         r"T has batch size 1 but points has 2"),
         (lambda: g.check_shape(torch.ones(3), [2], "bias"), r"bias: expected shape \(2,\), got \(3,\)"),
         (lambda: g.check_shape([1.0], ["N"], "bias"), r"bias: expected a torch.Tensor of shape \(N,\), got list"),
     ],
@@ -361,7 +362,8 @@ def _point_at(u: float, v: float, z: float) -> np.ndarray:
     return np.array([(u - 3.5) * z / 10.0, (v - 2.5) * z / 10.0, z])
 
 
-def _sparse(points, T=np.eye(4), K=K_SMALL, size=(H, W), **kw) -> np.ndarray:
+def _sparse(points, T=None, K=K_SMALL, size=(H, W), **kw) -> np.ndarray:
+    T = np.eye(4) if T is None else T
     return g.lidar_to_sparse_depth(np.asarray(points, dtype=np.float64), T, K, size, **kw)
 
 
@@ -472,7 +474,7 @@ def test_accumulate_sweeps_static_point_seen_from_two_poses_coincides():
     rng = np.random.default_rng(0)
     X_w = rng.normal(size=(20, 3))
     poses = []
-    for i in range(3):
+    for _ in range(3):
         R, _ = cv2.Rodrigues(rng.normal(size=3) * 0.3)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, rng.normal(size=3)

@@ -17,8 +17,8 @@ from selfdeco_lite.losses import (
     ssim,
     total_loss,
 )
+from selfdeco_lite.utils import image_to_tensor
 from selfdeco_lite.warp import inverse_warp
-
 
 # ----------------------------------------------------------------------------- NumPy references
 
@@ -122,7 +122,8 @@ def test_automask_strict_rule_ties_are_masked_out():
     # Within tie_tol counts as a tie (float round-off of an identity warp must not win).
     near = min_reprojection(_maps([0.19985, 0.15]), _maps([0.2, 0.2]))
     assert near.mask.flatten().tolist() == [False, True]
-    assert min_reprojection(_maps([0.19985, 0.15]), _maps([0.2, 0.2]), tie_tol=0.0).mask.flatten().tolist() == [True, True]
+    rep = min_reprojection(_maps([0.19985, 0.15]), _maps([0.2, 0.2]), tie_tol=0.0)
+    assert rep.mask.flatten().tolist() == [True, True]
     with pytest.raises(ValueError, match="tie_tol"):
         min_reprojection(warped, identity, tie_tol=-1.0)
 
@@ -199,7 +200,8 @@ def test_sparse_depth_sum_is_half_the_mean_for_500_points_at_paper_lambda():
 
 def test_gradcheck_sparse_depth_and_smoothness():
     depth = (1 + _rand(2, 1, 4, 5, seed=8)).requires_grad_()
-    sparse = torch.where(_rand(2, 1, 4, 5, seed=9) > 0.6, 3 * _rand(2, 1, 4, 5, seed=10), torch.zeros(2, 1, 4, 5, dtype=torch.float64))
+    sparse = torch.where(_rand(2, 1, 4, 5, seed=9) > 0.6, 3 * _rand(2, 1, 4, 5, seed=10),
+                         torch.zeros(2, 1, 4, 5, dtype=torch.float64))
     assert torch.autograd.gradcheck(lambda d: sparse_depth_loss(d, sparse, "sum"), (depth,))
     assert torch.autograd.gradcheck(lambda d: sparse_depth_loss(d, sparse, "mean"), (depth,))
     img = _rand(2, 3, 4, 5, seed=11)
@@ -239,7 +241,8 @@ def _toy_batch(b=2, h=12, w=16, n_src=2, seed=12, dtype=torch.float32):
         T[:, 0, 3] = 0.05 * (s + 1) * (-1) ** s
         T[:, 1, 3] = 0.02
         poses.append(T)
-    sparse = torch.where(torch.rand(b, 1, h, w, generator=g) > 0.8, 1 + 2 * torch.rand(b, 1, h, w, generator=g), torch.zeros(b, 1, h, w)).to(dtype)
+    measured = torch.rand(b, 1, h, w, generator=g) > 0.8
+    sparse = torch.where(measured, 1 + 2 * torch.rand(b, 1, h, w, generator=g), torch.zeros(b, 1, h, w)).to(dtype)
     inv = [0.3 + 0.4 * torch.rand(b, 1, h // 2**k, w // 2**k, generator=g, dtype=dtype) for k in range(2)]
     return target, sources, poses, K, sparse, inv
 
@@ -278,14 +281,16 @@ def test_total_loss_pose_validity_per_sample_and_per_source():
     l2, _ = total_loss(target, bad_sources, bad_poses, valid, K, sparse, inv, **kw)
     torch.testing.assert_close(l1, l2)
     # ... and equals sample 0 alone.
-    l0, _ = total_loss(target[:1], [s[:1] for s in sources], [p[:1] for p in poses], valid[:1, :], K[:1], sparse[:1], [d[:1] for d in inv], **kw)
+    l0, _ = total_loss(target[:1], [s[:1] for s in sources], [p[:1] for p in poses], valid[:1, :], K[:1], sparse[:1],
+                       [d[:1] for d in inv], **kw)
     torch.testing.assert_close(l1, l0)
     l2.backward()
     assert bool(torch.isfinite(inv[0].grad).all())
     assert float(inv[0].grad[1].abs().max()) == 0.0 and float(inv[0].grad[0].abs().max()) > 0.0
     # Per source: a frame with one good and one failed source equals using the good source alone.
     mixed = torch.tensor([[True, False], [True, False]])
-    lm, _ = total_loss(target, sources, [poses[0], torch.full_like(poses[1], float("nan"))], mixed, K, sparse, inv, **kw)
+    nan_pose = torch.full_like(poses[1], float("nan"))
+    lm, _ = total_loss(target, sources, [poses[0], nan_pose], mixed, K, sparse, inv, **kw)
     lg, _ = total_loss(target, sources[:1], poses[:1], mixed[:, :1], K, sparse, inv, **kw)
     torch.testing.assert_close(lm, lg)
     assert float(lm.detach()) > 0
@@ -296,7 +301,8 @@ def test_total_loss_pose_validity_per_sample_and_per_source():
 
 def test_total_loss_static_frames_are_fully_automasked():
     target, _, poses, K, sparse, inv = _toy_batch()
-    loss, parts = total_loss(target, [target.clone(), target.clone()], poses, None, K, sparse, inv, lambda_d=0, lambda_s=0)
+    loss, parts = total_loss(target, [target.clone(), target.clone()], poses, None, K, sparse, inv,
+                             lambda_d=0, lambda_s=0)
     assert float(parts["automask"]) == 0.0 and float(loss) == 0.0
     _, parts_off = total_loss(target, [target.clone(), target.clone()], poses, None, K, sparse, inv, automask=False)
     assert float(parts_off["photo"]) > 0.0 and float(parts_off["automask"]) > 0.5
@@ -339,8 +345,13 @@ def synthetic_pairs():
     out = []
     for seed in (0, 1, 2):
         seq = sd.synthetic.generate_sequence(frames=7, width=160, height=120, seed=seed)
-        img = lambda i: torch.from_numpy(seq.rgb[i]).permute(2, 0, 1).float()[None] / 255  # noqa: E731
-        rel = lambda s: sd.geometry.relative_pose(torch.from_numpy(seq.poses[s]), torch.from_numpy(seq.poses[3])).float()[None]  # noqa: E731
+        def img(i, seq=seq):
+            return image_to_tensor(seq.rgb[i])
+
+        def rel(s, seq=seq):
+            T_w_s, T_w_t = torch.from_numpy(seq.poses[s]), torch.from_numpy(seq.poses[3])
+            return sd.geometry.relative_pose(T_w_s, T_w_t).float()[None]
+
         out.append(dict(target=img(3), sources=[img(0), img(6)], poses=[rel(0), rel(6)],
                         K=torch.from_numpy(seq.K).float()[None], gt=torch.from_numpy(seq.gt[3])[None, None]))
     return out

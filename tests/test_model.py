@@ -10,7 +10,13 @@ import torch.nn.functional as F
 from torch.testing import assert_close
 
 from selfdeco_lite.model import (
-    VARIANTS, DepthEncoder, ResNetEncoder, SelfDeco, count_macs, count_parameters, load_imagenet_weights,
+    VARIANTS,
+    DepthEncoder,
+    ResNetEncoder,
+    SelfDeco,
+    count_macs,
+    count_parameters,
+    load_imagenet_weights,
 )
 from selfdeco_lite.pac import PacConv2d
 from selfdeco_lite.sparse_conv import SparseConv2d
@@ -174,7 +180,7 @@ def test_padding_convention_bottom_right():
     with torch.no_grad():
         out = model(rgb, sparse)
         full = model(padded_rgb, padded_sparse)
-    for i, (a, b) in enumerate(zip(out["inv_depth"], full["inv_depth"])):
+    for a, b in zip(out["inv_depth"], full["inv_depth"]):
         assert_close(a, b[:, :, :a.shape[2], :a.shape[3]])
 
 
@@ -237,7 +243,7 @@ def test_validation():
     with pytest.raises(ValueError, match="prior: this model has no prior"):
         model(rgb, sparse, torch.zeros(1, 2, 32, 32))
     with_prior = SelfDeco("2es-1d", "resnet18", width=0.125, prior="linear")
-    with pytest.raises(ValueError, match=r"prior \(fill, mask\): expected shape \(1, 2, 32, 32\), got \(1, 1, 32, 32\)"):
+    with pytest.raises(ValueError, match=r"prior \(fill, mask\): expected shape \(1, 2, 32, 32\), got \(1, 1, "):
         with_prior(rgb, sparse, torch.zeros(1, 1, 32, 32))
 
 

@@ -228,7 +228,8 @@ def test_moving_object_breaks_the_static_warp(seq):
         Y = X @ T[:3, :3].T + T[:3, 3]
         uvw = Y @ seq.K.T
         u, v = (uvw[..., 0] / uvw[..., 2]).astype(np.float32), (uvw[..., 1] / uvw[..., 2]).astype(np.float32)
-        ids = cv2.remap(seq.moving_mask[t + 1].astype(np.float32), u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        ids = cv2.remap(seq.moving_mask[t + 1].astype(np.float32), u, v, cv2.INTER_NEAREST,
+                        borderMode=cv2.BORDER_REPLICATE)
         inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
         errs["moving"].append((seq.moving_mask[t] != (ids > 0.5))[inside & seq.moving_mask[t]].mean())
         errs["static"].append((ids > 0.5)[inside & ~seq.moving_mask[t]].mean())

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from kornia.geometry import depth as kornia_depth
 
 import selfdeco_lite as sd
 from selfdeco_lite.warp import inverse_warp, pixels_to_grid
@@ -78,14 +79,14 @@ def test_points_behind_source_camera_are_invalid_and_zero():
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_matches_kornia_warp_frame_depth_in_interior(device):
-    kornia_depth = pytest.importorskip("kornia.geometry.depth")
     g = torch.Generator().manual_seed(2)
     b, h, w = 2, 24, 32
     K = torch.stack([torch.tensor([[40.0, 0, 15.5], [0, 38.0, 11.5], [0, 0, 1]]),
                      torch.tensor([[45.0, 0, 16.0], [0, 44.0, 12.0], [0, 0, 1]])]).to(device)
     src = F.avg_pool2d(torch.rand(b, 3, h + 2, w + 2, generator=g), 3, 1).to(device)
     depth = (2.0 + F.avg_pool2d(torch.rand(b, 1, h + 4, w + 4, generator=g), 5, 1)).to(device)
-    T = torch.stack([_pose(0.02, -0.03, 0.01, [0.05, -0.02, 0.03]), _pose(-0.01, 0.02, 0.03, [-0.04, 0.03, -0.05])]).to(device)
+    T = torch.stack([_pose(0.02, -0.03, 0.01, [0.05, -0.02, 0.03]),
+                     _pose(-0.01, 0.02, 0.03, [-0.04, 0.03, -0.05])]).to(device)
     ours, valid = inverse_warp(src, depth, T, K)
     ref = kornia_depth.warp_frame_depth(src, depth, T, K)  # kornia: grid_sample(align_corners=True), zeros
     interior = valid.clone()
