@@ -16,15 +16,17 @@ Use it with ``selfdeco_lite.keypoints.detect_and_describe(img, "r2d2", weights=P
 from __future__ import annotations
 
 import argparse
-import hashlib
-import os
 import sys
 import urllib.request
 from pathlib import Path
 
+from selfdeco_lite.datasets import download as dl
+from selfdeco_lite.keypoints import R2D2_SHA256
+from selfdeco_lite.utils import sha256_file
+
 COMMIT = "0ff8f6afcbea91f19613d0cb7d93143a977830f5"
 URL = f"https://raw.githubusercontent.com/naver/r2d2/{COMMIT}/models/r2d2_WASF_N16.pt"
-SHA256 = "9ae90e02a9a133d100ca7aeaa32f4d4d7736a6dd222a530a25c8f7da5e508528"
+SHA256 = R2D2_SHA256  # the library checks the same bytes when it loads them
 SIZE = 1950677
 DEFAULT_OUT = Path.home() / ".cache" / "selfdeco_lite" / "weights" / "r2d2_WASF_N16.pt"
 
@@ -33,14 +35,6 @@ R2D2 weights (Revaud et al., NeurIPS 2019), https://github.com/naver/r2d2 at com
 Licence: CC BY-NC-SA 3.0 -- NON-COMMERCIAL use only, share-alike, attribution to NAVER Corp.
 Anything derived from these weights inherits that licence. Do not commit the file to a repository.
 """
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def verify(path: Path, sha256: str = SHA256, size: int = SIZE) -> tuple[bool, str]:
@@ -81,50 +75,10 @@ def plan(out: Path) -> list[str]:
 
 def download(out: Path, url: str = URL, sha256: str = SHA256, size: int = SIZE, progress: bool = True,
              opener=urllib.request.urlopen, timeout: float = 60.0) -> Path:
-    """Download ``url`` to ``out`` through ``out.part``, resuming, then verify and rename atomically.
-
-    ``opener`` is ``urllib.request.urlopen`` (a fake one in tests). A ``.part`` that is longer than
-    ``size`` or fails verification is deleted, so the next run starts clean.
-    """
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    part = part_path(out)
-    have = part.stat().st_size if part.exists() else 0
-    if have > size:
-        part.unlink()
-        have = 0
-    if have < size:
-        req = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
-        with opener(req, timeout=timeout) as resp:
-            status = getattr(resp, "status", 200)
-            if have and status != 206:  # the server ignored the range: start again
-                have = 0
-            mode = "ab" if have else "wb"
-            bar = _bar(size, have, progress)
-            with open(part, mode) as f:
-                for block in iter(lambda: resp.read(1 << 16), b""):
-                    f.write(block)
-                    bar.update(len(block))
-            bar.close()
-    ok, msg = verify(part, sha256, size)
-    if not ok:
-        part.unlink(missing_ok=True)
-        raise RuntimeError(f"download failed verification ({msg}); the partial file was deleted, run again")
-    os.replace(part, out)
-    return out
-
-
-def _bar(total: int, initial: int, enabled: bool):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # progress is a nicety
-        enabled = False
-    if not enabled:
-        class _Null:
-            def update(self, n): ...
-            def close(self): ...
-        return _Null()
-    return tqdm(total=total, initial=initial, unit="B", unit_scale=True, desc="r2d2_WASF_N16.pt")
+    """Download ``url`` to ``out`` with the library's resumable, verified download
+    (:func:`selfdeco_lite.datasets.download.download`: through ``out.part``, HTTP Range resume, retries, size and
+    sha256 checked before the rename). ``opener`` is ``urllib.request.urlopen`` (a fake server in tests)."""
+    return dl.download(url, out, size=size, sha256=sha256, progress=progress, timeout=timeout, opener=opener)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -149,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.unlink()
     try:
         path = download(args.out, progress=not args.quiet)
-    except (OSError, RuntimeError) as e:  # URLError, HTTPError, timeouts, disk errors, bad checksum
+    except (OSError, ValueError) as e:  # URLError, HTTPError, timeouts, disk errors (OSError); bad size/checksum
         print(f"error: download of {URL} failed: {e}. Rerun to resume from {part_path(args.out)}.", file=sys.stderr)
         return 1
     print(f"saved {path} (verified). Use it with weights={str(path)!r}")

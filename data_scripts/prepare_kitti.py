@@ -24,8 +24,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from selfdeco_lite import download as dl
-from selfdeco_lite import real_data as rd
+from selfdeco_lite.datasets import download as dl
+from selfdeco_lite.datasets import kitti
+from selfdeco_lite.utils import progress_bar
 
 S3 = "https://s3.eu-central-1.amazonaws.com/avg-kitti"
 LICENCE = "KITTI, CC BY-NC-SA 3.0 (non-commercial, share-alike); cite Geiger et al. 2013 and Uhrig et al. 2017"
@@ -65,7 +66,7 @@ def _fetch(resources: list[dl.Resource], downloads: Path, args) -> list[Path] | 
     if not dl.confirm(resources, downloads, assume_yes=args.yes):
         return None
     return [dl.download(r.url, downloads / r.filename, size=r.size, sha256=r.sha256, md5=r.md5,
-                        show_progress=not args.quiet) for r in resources]
+                        progress=not args.quiet) for r in resources]
 
 
 def _done(archive: Path, args) -> None:
@@ -78,13 +79,13 @@ def step_selection(args) -> int:
     got = _fetch([SELECTION], downloads, args)
     if got is None:
         return 1
-    dl.extract_once(got[0], root, show_progress=not args.quiet)
-    sel = rd.find_kitti_val_selection(root)
+    dl.extract_once(got[0], root, progress=not args.quiet)
+    sel = kitti.find_kitti_val_selection(root)
     counts = {d: sum(1 for _ in (sel / d).iterdir()) for d in ("image", "velodyne_raw", "groundtruth_depth", "intrinsics")}
     if set(counts.values()) != {SELECTION_COUNT}:
         print(f"error: expected {SELECTION_COUNT} files in each folder of {sel}, found {counts}", file=sys.stderr)
         return 1
-    frames = rd.list_kitti_val_selection(sel)  # checks the official names and that every frame is complete
+    frames = kitti.list_kitti_val_selection(sel)  # checks the official names and that every frame is complete
     print(f"val_selection_cropped: {len(frames)} complete frames in {sel}")
     print(f"evaluate with: python -m selfdeco_lite evaluate {root} --protocol kitti --baseline ipbasic")
     _done(got[0], args)
@@ -101,8 +102,8 @@ def step_depth(args) -> int:
     if got is None:
         return 1
     for archive in got:
-        dl.extract_once(archive, _depth_root(args.root), show_progress=not args.quiet)
-    drives = rd.list_kitti_dc_drives(_depth_root(args.root))
+        dl.extract_once(archive, _depth_root(args.root), progress=not args.quiet)
+    drives = kitti.list_kitti_dc_drives(_depth_root(args.root))
     n = {s: sum(1 for v in drives.values() if v == s) for s in ("train", "val")}
     print(f"depth archives: {n['train']} train and {n['val']} val drives under {_depth_root(args.root)}")
     for archive in got:
@@ -111,7 +112,7 @@ def step_depth(args) -> int:
 
 
 def _selected_drives(args) -> dict[str, str]:
-    drives = rd.list_kitti_dc_drives(_depth_root(args.root))
+    drives = kitti.list_kitti_dc_drives(_depth_root(args.root))
     drives = {d: s for d, s in drives.items() if s in args.split}
     if args.drives:
         unknown = sorted(set(args.drives) - set(drives))
@@ -134,14 +135,14 @@ def step_raw(args) -> int:
             return 1
     for date in dates:
         r = _mirrored(raw_calib(date), args.mirror)
-        dl.extract_once(dl.download(r.url, downloads / r.filename, show_progress=not args.quiet), root / "raw",
-                        show_progress=not args.quiet)
-    for drive, split in dl.progress(list(drives.items()), desc="drives", enabled=not args.quiet):
+        dl.extract_once(dl.download(r.url, downloads / r.filename, progress=not args.quiet), root / "raw",
+                        progress=not args.quiet)
+    for drive, split in progress_bar(list(drives.items()), desc="drives", enabled=not args.quiet):
         r = _mirrored(raw_drive(drive), args.mirror)
-        archive = dl.download(r.url, downloads / r.filename, show_progress=not args.quiet)
-        dl.extract_once(archive, root / "raw", show_progress=not args.quiet)
-        paths = rd.convert_kitti_drive(root / "raw", _depth_root(root), drive, root / "sequences" / split,
-                                       camera=args.camera, max_frames=args.max_frames, show_progress=not args.quiet)
+        archive = dl.download(r.url, downloads / r.filename, progress=not args.quiet)
+        dl.extract_once(archive, root / "raw", progress=not args.quiet)
+        paths = kitti.convert_kitti_drive(root / "raw", _depth_root(root), drive, root / "sequences" / split,
+                                       camera=args.camera, max_frames=args.max_frames, progress=not args.quiet)
         print(f"{drive}: {', '.join(p.name for p in paths)}")
         _done(archive, args)
     print(f"sequence folders under {root / 'sequences'}; train with: python -m selfdeco_lite train "

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from selfdeco_lite import download as dl
-from selfdeco_lite import real_data as rd
+from selfdeco_lite.datasets import download as dl
+from selfdeco_lite.datasets import nyuv2
 
 NYU = "http://horatio.cs.nyu.edu/mit/silberman"
 NYU_LICENCE = "NYU Depth V2 (Silberman et al., ECCV 2012): research use, cite the paper; no formal licence stated"
@@ -59,15 +59,15 @@ def _labeled_resources(args) -> list[dl.Resource]:
 def verify_labeled(mat: Path, splits: Path) -> list[str]:
     """Check what can be checked: 1449 images of 480x640, a 654 / 795 split covering them. Returns problems."""
     problems = []
-    n = rd.nyuv2_labeled_count(mat)
-    if n != rd.NYU_NUM_LABELED:
-        problems.append(f"{mat}: {n} images, expected {rd.NYU_NUM_LABELED}")
-    first = next(rd.read_nyuv2_labeled(mat, [0]))
-    if first["rgb"].shape != (*rd.NYU_SIZE, 3):
+    n = nyuv2.nyuv2_labeled_count(mat)
+    if n != nyuv2.NYU_NUM_LABELED:
+        problems.append(f"{mat}: {n} images, expected {nyuv2.NYU_NUM_LABELED}")
+    first = next(nyuv2.read_nyuv2_labeled(mat, [0]))
+    if first["rgb"].shape != (*nyuv2.NYU_SIZE, 3):
         problems.append(f"{mat}: images are {first['rgb'].shape}, expected (480, 640, 3)")
-    split = rd.read_nyuv2_split(splits)
-    if split["test"].size != rd.NYU_NUM_TEST:
-        problems.append(f"{splits}: {split['test'].size} test indices, expected {rd.NYU_NUM_TEST}")
+    split = nyuv2.read_nyuv2_split(splits)
+    if split["test"].size != nyuv2.NYU_NUM_TEST:
+        problems.append(f"{splits}: {split['test'].size} test indices, expected {nyuv2.NYU_NUM_TEST}")
     if "train" in split:
         both = np.concatenate([split["train"], split["test"]])
         if np.unique(both).size != both.size or both.size != n:
@@ -81,13 +81,13 @@ def step_labeled(args) -> int:
     res = _labeled_resources(args)
     if not dl.confirm(res, args.root, assume_yes=args.yes):
         return 1
-    mat, splits = (dl.download(r.url, args.root / r.filename, size=r.size, show_progress=not args.quiet) for r in res)
+    mat, splits = (dl.download(r.url, args.root / r.filename, size=r.size, progress=not args.quiet) for r in res)
     problems = verify_labeled(mat, splits)
     for p in problems:
         print(f"error: {p}", file=sys.stderr)
     if problems:
         return 1
-    print(f"NYUv2 labeled: {rd.NYU_NUM_LABELED} images, {rd.NYU_NUM_TEST} official test indices in {args.root}")
+    print(f"NYUv2 labeled: {nyuv2.NYU_NUM_LABELED} images, {nyuv2.NYU_NUM_TEST} official test indices in {args.root}")
     print(f"evaluate with: python -m selfdeco_lite evaluate {args.root} --protocol nyuv2 --baseline ipbasic --samples 500")
     return 0
 
@@ -97,21 +97,21 @@ def step_sequences(args) -> int:
     r = _with_url(HDF5, args.mirror_hdf5)
     if not dl.confirm([r], downloads, assume_yes=args.yes):
         return 1
-    archive = dl.download(r.url, downloads / r.filename, show_progress=not args.quiet)
-    dl.extract_once(archive, args.root, show_progress=not args.quiet)
+    archive = dl.download(r.url, downloads / r.filename, progress=not args.quiet)
+    dl.extract_once(archive, args.root, progress=not args.quiet)
     src = args.root / "nyudepthv2"
     n_val = sum(1 for _ in (src / "val" / "official").glob("*.h5")) if (src / "val" / "official").is_dir() else 0
     scenes = sorted(p for p in (src / "train").iterdir() if p.is_dir()) if (src / "train").is_dir() else []
     n_train = sum(sum(1 for _ in s.glob("*.h5")) for s in scenes)
     print(f"HDF5 archive: {len(scenes)} training scenes with {n_train} frames, {n_val} val/official frames")
-    if n_val != rd.NYU_NUM_TEST or not scenes:
-        print(f"error: expected {rd.NYU_NUM_TEST} files in val/official and training scenes in {src}", file=sys.stderr)
+    if n_val != nyuv2.NYU_NUM_TEST or not scenes:
+        print(f"error: expected {nyuv2.NYU_NUM_TEST} files in val/official and training scenes in {src}", file=sys.stderr)
         return 1
     if args.delete_archives:
         archive.unlink(missing_ok=True)
-    paths = rd.convert_nyuv2_h5(src, args.root / "sequences", split="train", samples=args.samples, seed=args.seed,
+    paths = nyuv2.convert_nyuv2_h5(src, args.root / "sequences", split="train", samples=args.samples, seed=args.seed,
                                 size=args.size, scenes=args.scenes, max_frames=args.max_frames,
-                                show_progress=not args.quiet)
+                                progress=not args.quiet)
     print(f"{len(paths)} sequence folders under {args.root / 'sequences' / 'train'}; train with: "
           f"python -m selfdeco_lite train {args.root / 'sequences' / 'train'} --out runs/nyuv2")
     return 0

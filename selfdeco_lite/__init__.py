@@ -1,16 +1,24 @@
 """selfdeco_lite: self-supervised monocular depth completion (SelfDeco, Choi et al. ICRA 2021), for teaching.
 
-Modules mirror the notebooks: ``geometry`` (01), ``synthetic`` and ``io`` (data), ``viz`` (figures),
-``nb`` (notebook set-up), ``keypoints`` and ``pose`` (02), ``warp`` (03), ``losses`` (04),
-``sparse_conv`` (05), ``pac`` and ``model`` (06), ``data`` and ``train`` (07),
-``metrics``, ``baselines``, ``evaluate``, ``real_data`` (08; ``download`` for the data scripts); ``sample_data``:
-a 36-frame real indoor sequence shipped with the package; ``pretrained``: the shipped
-synthetic-rooms model (07, 08). ``import selfdeco_lite as sd`` then ``sd.geometry.project(...)``.
+Modules mirror the notebooks (each module's docstring names its notebook): ``geometry`` and ``synthetic`` (01),
+``keypoints``, ``pose`` and ``pose_cache`` (02), ``warp`` (03), ``losses`` (04), ``sparse_conv`` (05), ``pac`` and
+``model`` (06), ``data``, ``train`` and ``predict`` (07), ``metrics``, ``baselines`` and ``evaluate`` (08). Around
+them: ``io`` (sequence folders), ``viz`` (figures), ``nb`` (notebook set-up), ``utils`` (shared helpers),
+``datasets`` (NYUv2, KITTI and downloads, for researchers), ``sample_data`` (a 36-frame real indoor sequence
+shipped with the package), ``pretrained`` (the shipped synthetic-rooms model), ``demo`` and ``cli``.
+``import selfdeco_lite as sd`` then ``sd.geometry.project(...)``.
 """
 
-from . import (baselines, data, evaluate, geometry, io, keypoints, losses, metrics, model, nb, pac, pose, pretrained, real_data,
-               sample_data, sparse_conv, synthetic, train, viz, warp)
+from . import (baselines, data, datasets, evaluate, geometry, io, keypoints, losses, metrics, model, nb, pac, pose,
+               pose_cache, predict, pretrained, sample_data, sparse_conv, synthetic, train, utils, viz, warp)
+from .utils import moved_names
 
 __version__ = "0.1.0"
-__all__ = ["baselines", "data", "evaluate", "geometry", "io", "keypoints", "losses", "metrics", "model", "nb", "pac",
-           "pose", "pretrained", "real_data", "sample_data", "sparse_conv", "synthetic", "train", "viz", "warp", "__version__"]
+__all__ = ["baselines", "data", "datasets", "evaluate", "geometry", "io", "keypoints", "losses", "metrics", "model",
+           "nb", "pac", "pose", "pose_cache", "predict", "pretrained", "sample_data", "sparse_conv", "synthetic",
+           "train", "utils", "viz", "warp", "__version__"]
+
+# Modules that moved (one release): ``sd.real_data`` -> ``sd.datasets`` (nyuv2, kitti, mat5); ``sd.download`` ->
+# ``sd.datasets.download``. The old modules still import, and each of their names warns once used.
+__getattr__ = moved_names(__name__, {"real_data": "real_data", "download": "download"},
+                          homes={"real_data": "selfdeco_lite.datasets", "download": "selfdeco_lite.datasets.download"})

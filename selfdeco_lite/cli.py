@@ -1,12 +1,19 @@
 """Command line: ``python -m selfdeco_lite <command> ...`` (also installed as ``selfdeco-lite``).
 
 Commands:
-    synth     write synthetic indoor sequence folders
-    demo      the main job on the embedded synthetic default (figures + metrics under runs/demo)
-    poses     estimate and cache PnP-RANSAC poses between neighbouring frames (for training)
-    train     train SelfDeco (self-supervised), a Ma et al. 2019-style or a supervised baseline
-    predict   complete one sparse depth map with a trained checkpoint
-    evaluate  depth metrics of a model or a classical baseline (folder, NYUv2 or KITTI protocol)
+    synth       write synthetic indoor sequence folders
+    demo        the main job on the embedded synthetic default (figures + metrics under runs/demo)
+    poses       estimate and cache PnP-RANSAC poses between neighbouring frames (for training)
+    train       train SelfDeco (self-supervised), a Ma et al. 2019-style or a supervised baseline
+    predict     complete one sparse depth map with a trained checkpoint
+    evaluate    depth metrics of a model or a classical baseline (folder, NYUv2 or KITTI protocol)
+    pretrained  rebuild the shipped synthetic-rooms model and its model card
+
+Every command is registered the same way: ``_add_<command>(sub)`` declares its arguments and sets
+``func=_run_<command>``, which returns the exit code. Exit codes: 0 success; 1 an error in the inputs or
+while running (a message on stderr, no traceback); 2 a usage error (argparse's); 3 training stopped on a
+non-finite loss. Choices come from the library (``model.VARIANTS`` through ``TrainConfig``,
+``keypoints.METHODS``, ``baselines.BASELINES``), never from copied lists.
 """
 
 from __future__ import annotations
@@ -15,22 +22,48 @@ import argparse
 import sys
 from pathlib import Path
 
+from . import baselines, keypoints
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_NONFINITE = 0, 1, 2, 3
+
+IPBASIC_KITTI_CAP = 100.0
+"""IP-Basic's depth cap (metres) when the protocol has none: its published KITTI setting."""
+
 
 def _size(text: str) -> tuple[int, int]:
-    """Parse ``WxH`` into ``(W, H)``."""
+    """Parse command-line ``WxH`` text into the Python API's ``(H, W)``."""
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a size like 160x120 (WxH), got {text!r}") from None
     if w < 8 or h < 8:
         raise argparse.ArgumentTypeError(f"size must be at least 8x8, got {text!r}")
-    return w, h
+    return h, w
 
 
-def _cmd_synth(args: argparse.Namespace) -> int:
+# ----------------------------------------------------------------------------- synth
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    """synth OUT [--frames N] [--size WxH] ..."""
+    s = sub.add_parser("synth", help="write synthetic indoor sequence folder(s)",
+                       description="Render a synthetic indoor sequence (textured room, textureless ceiling, a moving "
+                                   "object, handheld camera, multi-beam LiDAR) and write it as a sequence folder.")
+    s.add_argument("out", type=Path, help="output sequence folder (or parent folder with --sequences > 1)")
+    s.add_argument("--frames", type=int, default=10, help="frames per sequence (default 10)")
+    s.add_argument("--size", type=_size, default=(160, 120), metavar="WxH", help="image size (default 160x120)")
+    s.add_argument("--seed", type=int, default=0, help="random seed; sequence i uses seed+i (default 0)")
+    s.add_argument("--sequences", type=int, default=1, help="number of sequences: OUT/seq_000, ... (default 1)")
+    s.add_argument("--beams", type=int, default=16, help="LiDAR beams (default 16)")
+    s.add_argument("--sweeps", type=int, default=1, help="LiDAR sweeps accumulated per frame (default 1)")
+    s.add_argument("--range-noise", type=float, default=0.0, help="LiDAR range noise std in metres (default 0)")
+    s.add_argument("--static", action="store_true", help="no moving object")
+    s.set_defaults(func=_run_synth)
+
+
+def _run_synth(args: argparse.Namespace) -> int:
     from . import synthetic
 
-    w, h = args.size
+    h, w = args.size
     lidar = synthetic.LidarConfig(beams=args.beams, sweeps=args.sweeps, range_noise=args.range_noise)
     cfg = synthetic.SynthConfig(width=w, height=h, frames=args.frames, seed=args.seed, lidar=lidar,
                                 moving_object=not args.static)
@@ -44,12 +77,67 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
+# ----------------------------------------------------------------------------- demo
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    """demo [--out DIR] [--steps N]"""
+    d = sub.add_parser("demo", help="run the main job on the synthetic default",
+                       description="Synthesise sequences, run every stage that exists end to end and write figures "
+                                   "and a metrics table under OUT.")
+    d.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    d.add_argument("--steps", type=int, default=300, help="training steps of the demo's CPU run (default 300)")
+    d.add_argument("--quiet", action="store_true", help="no progress output")
+    d.set_defaults(func=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
     run_demo(Path(args.out), seed=args.seed, progress=not args.quiet, train_steps=args.steps)
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- poses
+
+def _add_poses(sub: argparse._SubParsersAction) -> None:
+    """poses DATA [--method xfeat] [--offsets -1 1] ..."""
+    p = sub.add_parser(
+        "poses", help="pre-compute relative poses (keypoints + PnP-RANSAC on sparse depth) for training",
+        description="Estimate T_s_t for every frame and offset of every sequence folder under DATA and cache them in "
+                    "<seq>/poses_pnp_<method>.json (resumable; training reads the cache).")
+    p.add_argument("data", type=Path, help="a sequence folder or a folder of them")
+    p.add_argument("--method", choices=keypoints.METHODS, default=keypoints.DEFAULT_METHOD, help="keypoints (default: %(default)s)")
+    p.add_argument("--offsets", type=int, nargs="+", default=[-1, 1], help="source offsets (default: -1 1)")
+    p.add_argument("--max-keypoints", type=int, default=keypoints.DEFAULT_MAX_KEYPOINTS, help="per image (default: %(default)s)")
+    p.add_argument("--weights", type=Path, default=None, help="weights file (required for r2d2: r2d2_WASF_N16.pt)")
+    p.add_argument("--device", default="cpu", help="torch device for xfeat / r2d2 (default: cpu)")
+    p.add_argument("--overwrite", action="store_true", help="recompute existing caches")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_poses)
+
+
+def _run_poses(args: argparse.Namespace) -> int:
+    """Runs :func:`selfdeco_lite.pose_cache.precompute_poses` and prints one summary line per sequence."""
+    import time
+
+    import numpy as np
+
+    from .pose_cache import precompute_poses, read_pose_cache
+
+    t0 = time.perf_counter()
+    paths = precompute_poses(args.data, method=args.method, offsets=args.offsets, overwrite=args.overwrite,
+                             progress=not args.quiet, device=args.device, weights=args.weights,
+                             max_keypoints=args.max_keypoints)
+    for path in paths:
+        cache = read_pose_cache(path.parent, args.method, check_fingerprint=False)
+        exists = np.array([[0 <= i + o < len(cache.stems) for o in cache.offsets] for i in range(len(cache.stems))])
+        print(f"{path}: {int(cache.valid.sum())}/{int(exists.sum())} poses ok")
+    print(f"done in {time.perf_counter() - t0:.1f} s")
     return 0
 
+
+# ----------------------------------------------------------------------------- train
 
 _NONE = "none"
 _CLEARED = object()  # "--field none": set the field to None, whatever the recipe or config file say
@@ -63,7 +151,8 @@ def _config_fields():
     from .train import TrainConfig
 
     hints = typing.get_type_hints(TrainConfig)
-    return [(f, hints[f.name]) for f in dataclasses.fields(TrainConfig) if f.name not in ("data", "out")]
+    return [(f, hints[f.name]) for f in dataclasses.fields(TrainConfig)
+            if f.name not in ("data", "out") and f.metadata.get("cli", True)]
 
 
 def _flag_spec(f, tp) -> dict:
@@ -159,7 +248,23 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         target.add_argument(*names, dest=f.name, default=None, metavar=metavar, help=helptext, **spec)
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    """train DATA --out RUN [every TrainConfig field as a flag]"""
+    t = sub.add_parser("train", help="train a depth-completion network (self-supervised by default)",
+                       description="Train SelfDeco on sequence folders (python -m selfdeco_lite poses DATA first for "
+                                   "--pose pnp). Every TrainConfig field is a flag; flags override --config (a .toml "
+                                   "or .json file of TrainConfig fields), which overrides the recipe (--recipe auto: "
+                                   "the paper's on CUDA, the CPU recipe otherwise). Runs unchanged under torchrun "
+                                   "--nproc_per_node=K for multi-GPU / multi-process.")
+    t.add_argument("data", type=Path, help="folder of sequence folders to train on")
+    t.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, config.json, log.csv, curves.png")
+    t.add_argument("--config", type=Path, help="TOML/JSON file with TrainConfig fields")
+    t.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly where it stopped")
+    add_config_arguments(t)
+    t.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
     from .train import NonFiniteLossError, load_config, train
 
     given, cleared = {}, []
@@ -177,39 +282,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
         last = train(cfg, resume=args.resume)
     except NonFiniteLossError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 3
+        return EXIT_NONFINITE
     print(f"done: step {last.get('step', '?')}, checkpoint {Path(cfg.out) / 'checkpoint.pt'}")
-    return 0
+    return EXIT_OK
 
 
-def _cmd_predict(args: argparse.Namespace) -> int:
-    from . import io
-    from .train import ModelPredictor
+# ----------------------------------------------------------------------------- predict
 
-    rgb = io.read_rgb(args.rgb)
-    sparse = io.read_depth_png(args.sparse)
-    if sparse.shape != rgb.shape[:2]:
-        raise ValueError(f"--sparse is {sparse.shape[1]}x{sparse.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}")
-    depth = ModelPredictor(args.checkpoint, args.device)(rgb, sparse)
-    io.write_depth_png(args.out, depth.clip(0, io.MAX_DEPTH_PNG))
-    print(f"wrote {args.out} ({depth.shape[1]}x{depth.shape[0]}, depth {depth.min():.2f}-{depth.max():.2f} m)")
-    return 0
-
-
-def _add_train(sub) -> None:
-    t = sub.add_parser("train", help="train a depth-completion network (self-supervised by default)",
-                       description="Train SelfDeco on sequence folders (python -m selfdeco_lite poses DATA first for "
-                                   "--pose pnp). Every TrainConfig field is a flag; flags override --config (a .toml "
-                                   "or .json file of TrainConfig fields), which overrides the recipe (--recipe auto: "
-                                   "the paper's on CUDA, the CPU recipe otherwise). Runs unchanged under torchrun "
-                                   "--nproc_per_node=K for multi-GPU / multi-process.")
-    t.add_argument("data", type=Path, help="folder of sequence folders to train on")
-    t.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, config.json, log.csv, curves.png")
-    t.add_argument("--config", type=Path, help="TOML/JSON file with TrainConfig fields")
-    t.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly where it stopped")
-    add_config_arguments(t)
-    t.set_defaults(func=_cmd_train)
-
+def _add_predict(sub: argparse._SubParsersAction) -> None:
+    """predict --checkpoint C --rgb IMG --sparse PNG --out PNG"""
     p = sub.add_parser("predict", help="complete one sparse depth map with a trained model",
                        description="Run a trained checkpoint on one RGB image and its sparse depth PNG (uint16, m x 256) "
                                    "and write the dense depth as a PNG in the same encoding.")
@@ -218,55 +299,149 @@ def _add_train(sub) -> None:
     p.add_argument("--sparse", type=Path, required=True, help="sparse depth PNG, same size")
     p.add_argument("--out", type=Path, required=True, help="output depth PNG")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.set_defaults(func=_cmd_predict)
+    p.set_defaults(func=_run_predict)
+
+
+def _run_predict(args: argparse.Namespace) -> int:
+    from . import io
+    from .predict import ModelPredictor
+
+    rgb = io.read_rgb(args.rgb)
+    sparse = io.read_depth_png(args.sparse)
+    if sparse.shape != rgb.shape[:2]:
+        raise ValueError(f"--sparse is {sparse.shape[1]}x{sparse.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}")
+    depth = ModelPredictor(args.checkpoint, args.device)(rgb, sparse)
+    io.write_depth_png(args.out, depth.clip(0, io.MAX_DEPTH_PNG))
+    print(f"wrote {args.out} ({depth.shape[1]}x{depth.shape[0]}, depth {depth.min():.2f}-{depth.max():.2f} m)")
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    """evaluate DATA (--checkpoint C | --baseline B) [--protocol folder|nyuv2|kitti] ..."""
+    p = sub.add_parser(
+        "evaluate", help="evaluate a checkpoint or a classical baseline (folder, NYUv2 or KITTI protocol)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Evaluate depth completion and print a metrics table (mean over images).\n\n"
+                    "protocols and DATA:\n"
+                    "  folder  sequence folders with gt/ at or below DATA (synthetic or converted data)\n"
+                    "  nyuv2   DATA = nyu_depth_v2_labeled.mat or a folder holding it (and splits.mat);\n"
+                    "          the 654 official test images, exactly --samples seeded uniform samples,\n"
+                    "          228x304 crop (or --size native), depth cap 10 m\n"
+                    "  kitti   DATA = val_selection_cropped/ (or a folder above it), 1000 frames, mm and 1/km")
+    p.add_argument("data", type=Path, metavar="DATA", help="data to evaluate on (see the protocols above)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path, metavar="C", help="a trained model's checkpoint.pt")
+    src.add_argument("--baseline", choices=baselines.BASELINES, help="a classical baseline: nearest-neighbour fill or IP-Basic")
+    p.add_argument("--protocol", choices=("folder", "nyuv2", "kitti"), default="folder", help="default: folder")
+    p.add_argument("--samples", type=int, default=500, metavar="N",
+                   help="NYUv2: sparse samples per image (the paper: 200 or 500; default 500)")
+    p.add_argument("--seed", type=int, default=0, help="NYUv2: seed of the sparse sampling (default 0)")
+    p.add_argument("--split", type=Path, metavar="FILE",
+                   help="NYUv2: splits.mat or a text list of 1-based test indices (default: splits.mat next to the .mat)")
+    p.add_argument("--size", choices=("crop", "native"), default="crop",
+                   help="NYUv2: 228x304 protocol crop (default) or native 480x640")
+    p.add_argument("--max-depth", type=float, default=None, metavar="M",
+                   help="evaluation cap on ground truth in metres (NYUv2: 10; folder: none; KITTI has none)")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate only the first N images")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON")
+    p.add_argument("--device", default="cpu", help="device for --checkpoint (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_evaluate)
+
+
+def _nyuv2_paths(data: Path, split: Path | None) -> tuple[Path, Path | None]:
+    mat = data / "nyu_depth_v2_labeled.mat" if data.is_dir() else data
+    if split is None:
+        cand = mat.parent / "splits.mat"
+        split = cand if cand.is_file() else None
+    return mat, split
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    """Prints the metrics table and writes ``--json``."""
+    from .datasets.nyuv2 import NYU_MAX_DEPTH
+    from .evaluate import evaluate_folder, evaluate_kitti, evaluate_nyuv2, format_table, make_predictor, write_results
+
+    show = False if args.quiet else None
+    cap = NYU_MAX_DEPTH if args.protocol == "nyuv2" and args.max_depth is None else args.max_depth
+    # IP-Basic inverts depth below its cap: the evaluation cap where there is one, else KITTI's 100 m.
+    fill_cap = cap if cap is not None and args.protocol != "kitti" else IPBASIC_KITTI_CAP
+    predictor = make_predictor(baseline=args.baseline, checkpoint=args.checkpoint, max_depth=fill_cap,
+                               device=args.device)
+    if args.protocol == "nyuv2":
+        mat, split = _nyuv2_paths(args.data, args.split)
+        if split is None:
+            print(f"note: no split file given or found next to {mat}; evaluating every image in it "
+                  "(not the official 654-image test set)", file=sys.stderr)
+        res = evaluate_nyuv2(mat, predictor, split_path=split, samples=args.samples, seed=args.seed, size=args.size,
+                             max_depth=cap, limit=args.limit, progress=show)
+    elif args.protocol == "kitti":
+        if args.max_depth is not None:
+            print("note: the KITTI protocol evaluates every ground-truth pixel; --max-depth is ignored", file=sys.stderr)
+        res = evaluate_kitti(args.data, predictor, limit=args.limit, progress=show)
+    else:
+        res = evaluate_folder(args.data, predictor, max_depth=cap, limit=args.limit, progress=show)
+    print(format_table(res))
+    print(f"{res['protocol']}: {res['mean']['n_images']} images in {res['seconds']:.1f} s")
+    if args.json is not None:
+        print(f"wrote {write_results(res, args.json)}")
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- pretrained
+
+def _add_pretrained(sub: argparse._SubParsersAction) -> None:
+    """pretrained [--out DIR] [--work DIR] [--steps N]"""
+    from .pretrained import RECIPE, ROOT
+
+    p = sub.add_parser("pretrained", help="build the shipped synthetic-rooms model and its model card",
+                       description="Synthesise the rooms of pretrained.RECIPE, cache PnP poses, train the CPU "
+                                   "recipe self-supervised, export float16 weights and write the model card.")
+    p.add_argument("--out", type=Path, default=ROOT, help=f"weights and card folder (default {ROOT})")
+    p.add_argument("--work", type=Path, default=Path("runs/pretrained"),
+                   help="data and training run (default runs/pretrained; an interrupted build resumes)")
+    p.add_argument("--steps", type=int, default=None, help=f"training steps (default {RECIPE['steps']})")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_run_pretrained)
+
+
+def _run_pretrained(args: argparse.Namespace) -> int:
+    from .pretrained import _card_markdown, build
+
+    command = "python -m selfdeco_lite " + " ".join(sys.argv[1:]) if sys.argv[1:] else "make pretrained"
+    c = build(args.out, args.work, args.steps, args.threads, progress=not args.quiet, command=command)
+    print(_card_markdown(c))
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- parser
+
+COMMANDS = (("synth", _add_synth), ("demo", _add_demo), ("poses", _add_poses), ("train", _add_train),
+            ("predict", _add_predict), ("evaluate", _add_evaluate), ("pretrained", _add_pretrained))
+"""The subcommands in ``--help`` order, each with its registration function."""
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``python -m selfdeco_lite`` parser with every command of :data:`COMMANDS`."""
     p = argparse.ArgumentParser(prog="python -m selfdeco_lite", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    s = sub.add_parser("synth", help="write synthetic indoor sequence folder(s)",
-                       description="Render a synthetic indoor sequence (textured room, textureless ceiling, a moving "
-                                   "object, handheld camera, multi-beam LiDAR) and write it as a sequence folder.")
-    s.add_argument("out", type=Path, help="output sequence folder (or parent folder with --sequences > 1)")
-    s.add_argument("--frames", type=int, default=10, help="frames per sequence (default 10)")
-    s.add_argument("--size", type=_size, default=(160, 120), metavar="WxH", help="image size (default 160x120)")
-    s.add_argument("--seed", type=int, default=0, help="random seed; sequence i uses seed+i (default 0)")
-    s.add_argument("--sequences", type=int, default=1, help="number of sequences: OUT/seq_000, ... (default 1)")
-    s.add_argument("--beams", type=int, default=16, help="LiDAR beams (default 16)")
-    s.add_argument("--sweeps", type=int, default=1, help="LiDAR sweeps accumulated per frame (default 1)")
-    s.add_argument("--range-noise", type=float, default=0.0, help="LiDAR range noise std in metres (default 0)")
-    s.add_argument("--static", action="store_true", help="no moving object")
-    s.set_defaults(func=_cmd_synth)
-
-    d = sub.add_parser("demo", help="run the main job on the synthetic default",
-                       description="Synthesise sequences, run every stage that exists end to end and write figures "
-                                   "and a metrics table under OUT.")
-    d.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
-    d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    d.add_argument("--steps", type=int, default=300, help="training steps of the demo's CPU run (default 300)")
-    d.add_argument("--quiet", action="store_true", help="no progress output")
-    d.set_defaults(func=_cmd_demo)
-
-    from .evaluate import add_cli as add_evaluate
-    from .pose import add_cli as add_poses
-    from .pretrained import add_cli as add_pretrained
-
-    add_poses(sub)
-    _add_train(sub)
-    add_evaluate(sub)
-    add_pretrained(sub)
+    for _, add in COMMANDS:
+        add(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run the command; errors in the inputs exit with :data:`EXIT_ERROR` and a message."""
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:  # FileNotFoundError is an OSError
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":

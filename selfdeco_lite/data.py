@@ -1,5 +1,7 @@
 """Training data: a dataset over sequence folders yielding target, sources, sparse depth, K and poses.
 
+Notebook: 07_training.
+
 One sample is frame ``t`` of a sequence with its source frames ``t + o`` for each offset ``o``
 (default ``(-1, +1)``), the relative poses ``T_s_t`` (target -> source) from the PnP cache (or from
 ``poses.txt`` when ``pose="gt"``) with their validity, ``K`` for the returned image size, and the
@@ -10,7 +12,7 @@ Geometry is kept exact under every transform (docs/conventions.md):
 
 * **resize** to ``size``: RGB by area/bilinear interpolation, ``K`` by :func:`resize_intrinsics`,
   sparse depth by :func:`resize_sparse_depth` (points move, depths never mix across edges);
-* **crop** (``crop=(W, H)``, random when augmenting, centred otherwise): ``c_x, c_y`` shift;
+* **crop** (``crop=(H, W)``, random when augmenting, centred otherwise): ``c_x, c_y`` shift;
 * **horizontal flip** (augmentation): ``u' = W - 1 - u`` so ``c_x' = W - 1 - c_x``, and every pose is
   conjugated by ``F = diag(-1, 1, 1, 1)``: ``T_s_t' = F T_s_t F`` (the flipped camera sees the
   mirrored world, and mirrored points move with the mirrored motion);
@@ -34,10 +36,11 @@ import torch
 
 from . import io
 from .geometry import crop_intrinsics, relative_pose, resize_intrinsics, resize_sparse_depth
+from .utils import image_to_tensor
 
 __all__ = ["AugmentConfig", "SequenceDataset", "flip_pose", "collate"]
 
-PoseReader = Callable[[io.Sequence, Seq[int]], tuple[np.ndarray, np.ndarray]]
+PoseReader = Callable[[io.SequenceFolder, Seq[int]], tuple[np.ndarray, np.ndarray]]
 """``(sequence, offsets) -> (T_s_t (N, S, 4, 4), valid (N, S))`` for every frame of a sequence."""
 
 
@@ -68,7 +71,7 @@ def flip_pose(T: np.ndarray) -> np.ndarray:
     return F @ T @ F
 
 
-def gt_pose_reader(seq: io.Sequence, offsets: Seq[int]) -> tuple[np.ndarray, np.ndarray]:
+def gt_pose_reader(seq: io.SequenceFolder, offsets: Seq[int]) -> tuple[np.ndarray, np.ndarray]:
     """Relative poses from ``poses.txt`` (the ablation "what if poses were perfect")."""
     if seq.poses is None:
         raise ValueError(f"{seq.root}: pose='gt' needs poses.txt, which this sequence folder lacks")
@@ -84,13 +87,15 @@ def gt_pose_reader(seq: io.Sequence, offsets: Seq[int]) -> tuple[np.ndarray, np.
 
 
 def _resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    w, h = size
+    """Resize to ``size = (H, W)`` (cv2 takes ``(W, H)``)."""
+    h, w = size
     interp = cv2.INTER_AREA if w < rgb.shape[1] else cv2.INTER_LINEAR
     return cv2.resize(rgb, (w, h), interpolation=interp)
 
 
 def _resize_gt(gt: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    w, h = size
+    """Resize to ``size = (H, W)`` taking, for each output pixel, the input pixel whose centre is nearest."""
+    h, w = size
     return cv2.resize(gt, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)  # the pixel whose centre is nearest
 
 
@@ -100,8 +105,9 @@ class SequenceDataset(torch.utils.data.Dataset):
     Args:
         roots: a data folder (every sequence folder under it is used) or a list of sequence folders.
         offsets: source frame offsets; a target is used only if all its sources exist.
-        size: ``(W, H)`` to resize to (``None``: stored size).
-        crop: ``(W, H)`` crop after resizing (``None``: no crop). Random with augmentation, else centred.
+        size: ``(H, W)`` to resize to (``None``: stored size), the order of ``SequenceFolder.image_size`` and
+            :mod:`selfdeco_lite.geometry` (the command line's ``WxH`` text is converted once, by the CLI).
+        crop: ``(H, W)`` crop after resizing (``None``: no crop). Random with augmentation, else centred.
         pose: ``"pnp"`` (the cached PnP poses of ``python -m selfdeco_lite poses``), ``"gt"``
             (``poses.txt``) or a :data:`PoseReader`.
         pnp_method: which PnP cache to read (``"xfeat"``, ...).
@@ -162,9 +168,9 @@ class SequenceDataset(torch.utils.data.Dataset):
         if not self.items:
             raise ValueError(f"no frame has all its sources {self.offsets}: sequences are too short")
         if crop is not None:
-            w, h = size or self.sequences[0].image_size[::-1]
-            if crop[0] > w or crop[1] > h:
-                raise ValueError(f"crop {crop} is larger than the image {(w, h)}")
+            h, w = size or self.sequences[0].image_size
+            if crop[0] > h or crop[1] > w:
+                raise ValueError(f"crop (H, W) = {tuple(crop)} is larger than the image (H, W) = {(h, w)}")
 
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation draw (call once per epoch)."""
@@ -173,32 +179,32 @@ class SequenceDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
-    def _geometry(self, seq: io.Sequence, rng: np.random.Generator | None):
+    def _geometry(self, seq: io.SequenceFolder, rng: np.random.Generator | None):
         """Resize factors, crop window and flip decided once per sample."""
         h0, w0 = seq.image_size
-        w, h = self.size or (w0, h0)
+        h, w = self.size or (h0, w0)
         K = resize_intrinsics(seq.K, (h0, w0), (h, w))
         top = left = 0
         if self.crop is not None:
-            cw, ch = self.crop
+            ch, cw = self.crop
             if rng is not None and self.augment.crop:
                 top, left = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
             else:
                 top, left = (h - ch) // 2, (w - cw) // 2
             K = crop_intrinsics(K, top, left)
         flip = bool(rng is not None and self.augment.flip and rng.random() < 0.5)
-        return (w, h), (top, left), flip, K
+        return (h, w), (top, left), flip, K
 
     def _image(self, img: np.ndarray, geo, kind: str) -> np.ndarray:
         size, (top, left), flip, _ = geo
         if kind == "rgb":
-            img = _resize_rgb(img, size) if img.shape[1::-1] != tuple(size) else img
+            img = _resize_rgb(img, size) if img.shape[:2] != tuple(size) else img
         elif kind == "sparse":
-            img = resize_sparse_depth(img, size[::-1]) if img.shape[::-1] != tuple(size) else img
+            img = resize_sparse_depth(img, size) if img.shape != tuple(size) else img
         else:
-            img = _resize_gt(img, size) if img.shape[::-1] != tuple(size) else img
+            img = _resize_gt(img, size) if img.shape != tuple(size) else img
         if self.crop is not None:
-            img = img[top:top + self.crop[1], left:left + self.crop[0]]
+            img = img[top:top + self.crop[0], left:left + self.crop[1]]
         return np.ascontiguousarray(img[:, ::-1] if flip else img)
 
     def __getitem__(self, index: int) -> dict:
@@ -206,7 +212,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         seq = self.sequences[k]
         rng = np.random.default_rng((self.seed, self.epoch, index)) if self.augment is not None else None
         geo = self._geometry(seq, rng)
-        (w, h), _, flip, K = geo
+        (h, w), _, flip, K = geo
         frame = seq.frame(t)
         rgb = self._image(frame.rgb, geo, "rgb")
         sources = [self._image(seq.frame(t + o).rgb, geo, "rgb") for o in self.offsets]
@@ -214,7 +220,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         T = T_all[t].copy()
         valid = valid_all[t].copy()
         if flip:
-            out_w = self.crop[0] if self.crop is not None else w
+            out_w = self.crop[1] if self.crop is not None else w
             K = K.copy()
             K[0, 2] = out_w - 1 - K[0, 2]
             K[0, 1] = -K[0, 1]
@@ -222,7 +228,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         T = np.where(valid[:, None, None], T, np.eye(4))  # invalid poses are flagged, never used
         sparse = self._image(frame.sparse, geo, "sparse").astype(np.float32)
         sparse_in = self._holdout(sparse, rng) if rng is not None and self.augment.holdout else sparse
-        to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float() / 255.0  # noqa: E731
+        to_t = lambda a: image_to_tensor(a)[0]  # (3, H, W) float in [0, 1]
         rgb_t = to_t(rgb)
         item = {
             "rgb": rgb_t,
@@ -270,8 +276,8 @@ class SequenceDataset(torch.utils.data.Dataset):
 
 
 def _pnp_reader(method: str) -> PoseReader:
-    def read(seq: io.Sequence, offsets: Seq[int]) -> tuple[np.ndarray, np.ndarray]:
-        from .pose import read_pose_cache
+    def read(seq: io.SequenceFolder, offsets: Seq[int]) -> tuple[np.ndarray, np.ndarray]:
+        from .pose_cache import read_pose_cache
 
         cache = read_pose_cache(seq.root, method=method, offsets=offsets)
         return cache.T_s_t, cache.valid

@@ -32,7 +32,7 @@ __all__ = ["run_demo", "sequence_stats", "photometric_check"]
 DEMO_SEQUENCES = 3
 DEMO_VAL_SEQUENCES = 2
 DEMO_FRAMES = 12
-DEMO_SIZE = (160, 120)
+DEMO_SIZE = (120, 160)  # (H, W)
 DEMO_TRAIN_STEPS = 300
 
 
@@ -41,7 +41,7 @@ def _log(progress: bool, msg: str) -> None:
         print(msg, flush=True)
 
 
-def sequence_stats(seq: io.Sequence) -> dict:
+def sequence_stats(seq: io.SequenceFolder) -> dict:
     """Input statistics of a sequence folder: LiDAR density, coverage of image rows, depth ranges."""
     sparse = np.stack([seq.frame(i).sparse for i in range(len(seq))])
     valid = sparse > 0
@@ -58,7 +58,7 @@ def sequence_stats(seq: io.Sequence) -> dict:
     return stats
 
 
-def photometric_check(seq: io.Sequence) -> dict:
+def photometric_check(seq: io.SequenceFolder) -> dict:
     """Mean photometric error of warping frame t+1 into t: with gt depth + gt pose, unwarped, constant 1 m.
 
     The ground truth is consistent when the first is far below the other two.
@@ -79,7 +79,7 @@ def photometric_check(seq: io.Sequence) -> dict:
     return {f"photo_{k}": float(np.mean(v)) for k, v in errs.items()}
 
 
-def _frames_figure(seq: io.Sequence, n: int = 3):
+def _frames_figure(seq: io.SequenceFolder, n: int = 3):
     idx = np.linspace(0, len(seq) - 1, n).round().astype(int)
     panels = []
     frames = [seq.frame(int(i)) for i in idx]
@@ -91,14 +91,15 @@ def _frames_figure(seq: io.Sequence, n: int = 3):
 
 
 def _table(rows: list[dict]) -> str:
-    from .evaluate import markdown_table
+    from .utils import markdown_table
 
     return markdown_table(rows)
 
 
 def _pose_stage(seqs: list[Path], progress: bool) -> dict:
     """PnP-RANSAC poses (XFeat) for every adjacent pair, cached; their errors against poses.txt."""
-    from .pose import evaluate_poses, precompute_poses, read_pose_cache
+    from .pose import evaluate_poses
+    from .pose_cache import precompute_poses, read_pose_cache
 
     # the demo has just rewritten its data: a cache left by an earlier run (other options) is recomputed
     precompute_poses(seqs[0].parent, method="xfeat", offsets=(-1, 1), progress=progress, overwrite=True)
@@ -129,12 +130,13 @@ def _prediction_figure(val_dir: Path, predictors: dict, index: int = 4):
 
 def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int = DEMO_TRAIN_STEPS) -> dict:
     """Run every stage end to end; returns the metrics written to ``out/metrics.json``."""
-    from .train import ModelPredictor, Trainer, load_config
+    from .predict import ModelPredictor
+    from .train import Trainer, load_config
 
     out = Path(out)
     t_start = time.perf_counter()
     data = out / "data"
-    w, h = DEMO_SIZE
+    h, w = DEMO_SIZE
     _log(progress, f"[1/7] synthesising {DEMO_SEQUENCES} training + {DEMO_VAL_SEQUENCES} held-out sequences "
                    f"({DEMO_FRAMES} frames, {w}x{h}) into {data}")
     t0 = time.perf_counter()
@@ -176,7 +178,7 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
                   "IP-Basic": make_predictor(baseline="ipbasic", max_depth=synthetic.DEFAULT_MAX_DEPTH)}
     evals = []
     for name, pred in predictors.items():
-        res = evaluate_folder(data / "val", pred, show_progress=False)
+        res = evaluate_folder(data / "val", pred, progress=False)
         evals.append({"method": name, **{k: res["mean"][k] for k in ("rmse", "mae", "abs_rel", "delta1")}})
 
     _log(progress, "[7/7] figures")

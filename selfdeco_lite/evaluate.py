@@ -1,5 +1,7 @@
 """Evaluation protocols: sequence folders, NYUv2 (654 official test images) and KITTI (val_selection_cropped).
 
+Notebook: 08_evaluation_nyuv2_kitti.
+
 A **predictor** is any callable ``(rgb (H, W, 3) uint8, sparse (H, W) metres, K (3, 3)) -> depth (H, W)
 metres`` (NumPy or torch). The classical baselines are predictors (:func:`selfdeco_lite.baselines.make_baseline`);
 a trained network becomes one through :func:`make_predictor` (see there for the extension point).
@@ -18,33 +20,25 @@ protocol's reporting units (NYUv2 and folders: m, 1/m and %; KITTI: mm, 1/km and
 
 from __future__ import annotations
 
-import argparse
-import importlib
 import json
-import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from . import io, real_data
-from .baselines import BASELINES, make_baseline
-from .download import progress
+from . import io
+from .baselines import make_baseline
+from .datasets import kitti, nyuv2
 from .geometry import sample_sparse
 from .metrics import METRIC_KEYS, aggregate_metrics, depth_metrics, far_from_points, to_units, unit_labels
+from .utils import markdown_table, progress_bar, renamed_kwargs
 
-__all__ = ["Predictor", "make_predictor", "predict", "markdown_table", "kitti_interpolate_background", "evaluate_folder",
-           "evaluate_far",
-           "evaluate_nyuv2", "evaluate_kitti", "format_table", "write_results", "add_cli", "cmd_evaluate"]
+__all__ = ["Predictor", "make_predictor", "predict", "markdown_table", "kitti_interpolate_background",
+           "evaluate_folder", "evaluate_far", "evaluate_nyuv2", "evaluate_kitti", "format_table", "write_results"]
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], "np.ndarray | torch.Tensor"]
-
-CHECKPOINT_HOOK = ("selfdeco_lite.train", "load_predictor")
-"""Where :func:`make_predictor` looks for the trained-model loader: ``load_predictor(checkpoint, device)``
-returning a :data:`Predictor` (issue #6 provides it)."""
-
 
 # ----------------------------------------------------------------------------- predictors
 
@@ -55,9 +49,8 @@ def make_predictor(baseline: str | None = None, checkpoint: str | Path | None = 
 
     Args:
         baseline: ``"nn"`` or ``"ipbasic"`` (:data:`selfdeco_lite.baselines.BASELINES`).
-        checkpoint: a trained model's ``checkpoint.pt``. **Extension point:** it is handed to
-            ``selfdeco_lite.train.load_predictor(checkpoint, device)`` (:data:`CHECKPOINT_HOOK`), which the
-            training module provides; until it exists this raises ``ValueError`` saying so.
+        checkpoint: a trained model's ``checkpoint.pt`` (or the shipped weights), loaded by
+            :func:`selfdeco_lite.predict.load_predictor`.
         predictor: any callable ``(rgb, sparse, K) -> depth``, returned as is (e.g. a lambda around a model).
         max_depth: IP-Basic's inversion depth (KITTI 100 m, NYUv2 10 m).
         device: for checkpoints.
@@ -74,14 +67,9 @@ def make_predictor(baseline: str | None = None, checkpoint: str | Path | None = 
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    module, name = CHECKPOINT_HOOK
-    try:
-        loader = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError):
-        raise ValueError(f"evaluating a checkpoint needs {module}.{name}(checkpoint, device) from the training "
-                         "module (issue #6), which is not available yet; evaluate a baseline with --baseline "
-                         f"{'|'.join(BASELINES)}") from None
-    return loader(path, device)
+    from .predict import load_predictor  # torch model code only when a checkpoint is evaluated
+
+    return load_predictor(path, device)
 
 
 def _describe(predictor: Predictor) -> str:
@@ -151,9 +139,10 @@ def _finish(protocol: str, predictor: Predictor, units: str, per_image: list[dic
             "seconds": time.perf_counter() - t0}
 
 
+@renamed_kwargs(show_progress="progress")
 def evaluate_folder(data: str | Path, predictor: Predictor, min_depth: float | None = None,
                     max_depth: float | None = None, units: str = "m", limit: int | None = None,
-                    show_progress: bool | None = None) -> dict:
+                    progress: bool | None = None) -> dict:
     """Evaluate on every frame of every sequence folder with ``gt/`` at or below ``data``.
 
     The predictor sees each frame's ``rgb``, ``sparse`` and the folder's ``K``; metrics against ``gt``
@@ -166,7 +155,7 @@ def evaluate_folder(data: str | Path, predictor: Predictor, min_depth: float | N
         raise ValueError(f"{data}: no sequence folder with gt/ (ground truth) found; the folder protocol needs gt")
     jobs = [(s, i) for s in seqs for i in range(len(s))][:limit]
     per_image = []
-    for seq, i in progress(jobs, desc="evaluate", enabled=show_progress):
+    for seq, i in progress_bar(jobs, desc="evaluate", enabled=progress):
         f = seq.frame(i)
         pred = predict(predictor, f.rgb, f.sparse, seq.K)
         per_image.append({"sequence": seq.name, "stem": f.stem,
@@ -199,21 +188,22 @@ def evaluate_far(predictors: dict[str, Predictor], data: str | Path, far_radius:
     return out
 
 
+@renamed_kwargs(show_progress="progress")
 def evaluate_nyuv2(mat_path: str | Path, predictor: Predictor, split_path: str | Path | None = None,
-                   samples: int = 500, seed: int = 0, size: str = "crop", max_depth: float = real_data.NYU_MAX_DEPTH,
+                   samples: int = 500, seed: int = 0, size: str = "crop", max_depth: float = nyuv2.NYU_MAX_DEPTH,
                    clamp: bool = True, limit: int | None = None, indices: Sequence[int] | None = None,
-                   show_progress: bool | None = None) -> dict:
+                   progress: bool | None = None) -> dict:
     """The NYUv2 depth-completion protocol on the labeled ``.mat``.
 
     For each test image (``split_path``'s ``testNdxs``: the 654 official ones; without a split file every
     image in the file, or the 0-based ``indices`` given):
 
-    1. :func:`selfdeco_lite.real_data.nyuv2_protocol`: 240x320 resize + 228x304 centre crop (``size="crop"``)
+    1. :func:`selfdeco_lite.nyuv2.nyuv2_protocol`: 240x320 resize + 228x304 centre crop (``size="crop"``)
        or native 480x640, with ``K`` adjusted;
     2. ground truth valid where ``0 < g <= max_depth`` (10 m);
     3. sparse input = **exactly** ``samples`` pixels drawn uniformly without replacement among the valid
        ground truth (:func:`selfdeco_lite.geometry.sample_sparse`), from a generator seeded by
-       ``(seed, image index)`` (:func:`selfdeco_lite.real_data.nyuv2_sample_seed`) -- the same points on
+       ``(seed, image index)`` (:func:`selfdeco_lite.nyuv2.nyuv2_sample_seed`) -- the same points on
        every run, unlike the unseeded Bernoulli sampler of Ma et al., which keeps N only on average;
     4. prediction, clamped to ``[1 mm, max_depth]`` when ``clamp`` (as NLSPN does), then the metrics.
 
@@ -225,15 +215,15 @@ def evaluate_nyuv2(mat_path: str | Path, predictor: Predictor, split_path: str |
     if indices is not None and split_path is not None:
         raise ValueError("evaluate_nyuv2: give split_path= or indices=, not both")
     if split_path is not None:
-        indices = real_data.read_nyuv2_split(split_path)["test"]
-    n_file = real_data.nyuv2_labeled_count(mat_path)
+        indices = nyuv2.read_nyuv2_split(split_path)["test"]
+    n_file = nyuv2.nyuv2_labeled_count(mat_path)
     todo = list(range(n_file) if indices is None else indices)[:limit]
     per_image = []
-    for fr in progress(real_data.read_nyuv2_labeled(mat_path, todo), total=len(todo), desc="NYUv2",
-                       enabled=show_progress):
-        rgb, depth, K = real_data.nyuv2_protocol(fr["rgb"], fr["depth"], real_data.NYU_K, size=size)
+    for fr in progress_bar(nyuv2.read_nyuv2_labeled(mat_path, todo), total=len(todo), desc="NYUv2",
+                       enabled=progress):
+        rgb, depth, K = nyuv2.nyuv2_protocol(fr["rgb"], fr["depth"], nyuv2.NYU_K, size=size)
         gt = np.where(depth <= max_depth, depth, 0.0).astype(np.float32)
-        sparse = sample_sparse(gt, samples, real_data.nyuv2_sample_seed(seed, fr["index"]))
+        sparse = sample_sparse(gt, samples, nyuv2.nyuv2_sample_seed(seed, fr["index"]))
         pred = predict(predictor, rgb, sparse, K)
         if clamp:
             pred = np.clip(pred, 1e-3, max_depth)
@@ -247,8 +237,9 @@ def evaluate_nyuv2(mat_path: str | Path, predictor: Predictor, split_path: str |
     return _finish("nyuv2", predictor, "m", per_image, settings, t0)
 
 
+@renamed_kwargs(show_progress="progress")
 def evaluate_kitti(root: str | Path, predictor: Predictor, quantize: bool = True, limit: int | None = None,
-                   show_progress: bool | None = None) -> dict:
+                   progress: bool | None = None) -> dict:
     """The KITTI depth-completion validation protocol on ``val_selection_cropped`` (1000 frames, 352x1216).
 
     Inputs are the official ``velodyne_raw`` and per-image ``intrinsics``; metrics against
@@ -258,29 +249,20 @@ def evaluate_kitti(root: str | Path, predictor: Predictor, quantize: bool = True
     ``per_image`` entries carry ``name``. Units: mm, 1/km, %.
     """
     t0 = time.perf_counter()
-    frames = real_data.list_kitti_val_selection(root)[:limit]
+    frames = kitti.list_kitti_val_selection(root)[:limit]
     per_image = []
-    for frame in progress(frames, desc="KITTI", enabled=show_progress):
-        f = real_data.read_kitti_selection_frame(frame)
+    for frame in progress_bar(frames, desc="KITTI", enabled=progress):
+        f = kitti.read_kitti_selection_frame(frame)
         pred = predict(predictor, f["rgb"], f["sparse"], f["K"])
         if quantize:
             pred = np.round(np.clip(np.nan_to_num(pred, nan=0.0), 0.0, io.MAX_DEPTH_PNG) * io.DEPTH_SCALE) / io.DEPTH_SCALE
         pred = kitti_interpolate_background(pred)
         per_image.append({"name": f["name"], **depth_metrics(pred, f["gt"])})
-    settings = {"root": str(real_data.find_kitti_val_selection(root)), "frames": len(frames), "quantize": quantize}
+    settings = {"root": str(kitti.find_kitti_val_selection(root)), "frames": len(frames), "quantize": quantize}
     return _finish("kitti", predictor, "mm", per_image, settings, t0)
 
 
 # ----------------------------------------------------------------------------- reporting
-
-
-def markdown_table(rows: Sequence[dict], digits: int = 3) -> str:
-    """Rows of dicts as a Markdown table: the union of their keys as columns, floats to ``digits`` places."""
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    fmt = lambda v: f"{v:.{digits}f}" if isinstance(v, float) else str(v)  # noqa: E731
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def format_table(results: dict | Sequence[dict], names: Sequence[str] | None = None, digits: int = 3) -> str:
@@ -290,12 +272,9 @@ def format_table(results: dict | Sequence[dict], names: Sequence[str] | None = N
         raise ValueError("results: nothing to tabulate")
     units = rows[0]["units"]
     names = list(names) if names is not None else [r["predictor"] for r in rows]
-    head = ["method"] + [f"{k} [{units[k]}]" if units[k] not in ("1", "fraction") else k for k in METRIC_KEYS] + ["images"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, r in zip(names, rows):
-        vals = [f"{r['mean'][k]:.{digits}f}" for k in METRIC_KEYS]
-        lines.append("| " + " | ".join([name, *vals, str(r["mean"]["n_images"])]) + " |")
-    return "\n".join(lines)
+    head = ["method", *(f"{k} [{units[k]}]" if units[k] not in ("1", "fraction") else k for k in METRIC_KEYS), "images"]
+    body = [[name, *(float(r["mean"][k]) for k in METRIC_KEYS), r["mean"]["n_images"]] for name, r in zip(names, rows)]
+    return markdown_table(body, digits=digits, header=head)
 
 
 def write_results(results: dict, path: str | Path) -> Path:
@@ -304,81 +283,3 @@ def write_results(results: dict, path: str | Path) -> Path:
     with io.atomic_write(path) as tmp:
         tmp.write_text(json.dumps(results, indent=1))
     return path
-
-
-# ----------------------------------------------------------------------------- command line
-
-
-def add_cli(subparsers) -> argparse.ArgumentParser:
-    """Register ``evaluate`` on an ``argparse`` sub-parser collection; the handler is :func:`cmd_evaluate`."""
-    p = subparsers.add_parser(
-        "evaluate", help="evaluate a checkpoint or a classical baseline (folder, NYUv2 or KITTI protocol)",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Evaluate depth completion and print a metrics table (mean over images).\n\n"
-                    "protocols and DATA:\n"
-                    "  folder  sequence folders with gt/ at or below DATA (synthetic or converted data)\n"
-                    "  nyuv2   DATA = nyu_depth_v2_labeled.mat or a folder holding it (and splits.mat);\n"
-                    "          the 654 official test images, exactly --samples seeded uniform samples,\n"
-                    "          228x304 crop (or --size native), depth cap 10 m\n"
-                    "  kitti   DATA = val_selection_cropped/ (or a folder above it), 1000 frames, mm and 1/km")
-    p.add_argument("data", type=Path, metavar="DATA", help="data to evaluate on (see the protocols above)")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", type=Path, metavar="C", help="a trained model's checkpoint.pt")
-    src.add_argument("--baseline", choices=BASELINES, help="a classical baseline: nearest-neighbour fill or IP-Basic")
-    p.add_argument("--protocol", choices=("folder", "nyuv2", "kitti"), default="folder", help="default: folder")
-    p.add_argument("--samples", type=int, default=500, metavar="N",
-                   help="NYUv2: sparse samples per image (the paper: 200 or 500; default 500)")
-    p.add_argument("--seed", type=int, default=0, help="NYUv2: seed of the sparse sampling (default 0)")
-    p.add_argument("--split", type=Path, metavar="FILE",
-                   help="NYUv2: splits.mat or a text list of 1-based test indices (default: splits.mat next to the .mat)")
-    p.add_argument("--size", choices=("crop", "native"), default="crop",
-                   help="NYUv2: 228x304 protocol crop (default) or native 480x640")
-    p.add_argument("--max-depth", type=float, default=None, metavar="M",
-                   help="evaluation cap on ground truth in metres (NYUv2: 10; folder: none; KITTI has none)")
-    p.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate only the first N images")
-    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON")
-    p.add_argument("--device", default="cpu", help="device for --checkpoint (default cpu)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_evaluate)
-    return p
-
-
-def _nyuv2_paths(data: Path, split: Path | None) -> tuple[Path, Path | None]:
-    mat = data / "nyu_depth_v2_labeled.mat" if data.is_dir() else data
-    if split is None:
-        cand = mat.parent / "splits.mat"
-        split = cand if cand.is_file() else None
-    return mat, split
-
-
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    """Handler of ``python -m selfdeco_lite evaluate``: prints the table, writes ``--json``; returns the exit code."""
-    show = False if args.quiet else None
-    if args.protocol == "nyuv2":
-        cap = real_data.NYU_MAX_DEPTH if args.max_depth is None else args.max_depth
-    else:
-        cap = args.max_depth
-    try:
-        predictor = make_predictor(baseline=args.baseline, checkpoint=args.checkpoint,
-                                   max_depth=cap if args.protocol == "nyuv2" else 100.0, device=args.device)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.protocol == "nyuv2":
-        mat, split = _nyuv2_paths(args.data, args.split)
-        if split is None:
-            print(f"note: no split file given or found next to {mat}; evaluating every image in it "
-                  "(not the official 654-image test set)", file=sys.stderr)
-        res = evaluate_nyuv2(mat, predictor, split_path=split, samples=args.samples, seed=args.seed, size=args.size,
-                             max_depth=cap, limit=args.limit, show_progress=show)
-    elif args.protocol == "kitti":
-        if args.max_depth is not None:
-            print("note: the KITTI protocol evaluates every ground-truth pixel; --max-depth is ignored", file=sys.stderr)
-        res = evaluate_kitti(args.data, predictor, limit=args.limit, show_progress=show)
-    else:
-        res = evaluate_folder(args.data, predictor, max_depth=cap, limit=args.limit, show_progress=show)
-    print(format_table(res))
-    print(f"{res['protocol']}: {res['mean']['n_images']} images in {res['seconds']:.1f} s")
-    if args.json is not None:
-        print(f"wrote {write_results(res, args.json)}")
-    return 0

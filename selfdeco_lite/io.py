@@ -1,4 +1,7 @@
-"""Reading and writing sequence folders, depth PNGs, pose and intrinsics files, KITTI raw files.
+"""Reading and writing sequence folders, depth PNGs, pose and intrinsics files.
+
+Real datasets' own formats (NYUv2, KITTI) live in :mod:`selfdeco_lite.datasets`. Notebook: 01_lidar_projection
+writes the first sequence folder; every later notebook reads them.
 
 The sequence folder (``docs/conventions.md`` section 2)::
 
@@ -25,6 +28,7 @@ import numpy as np
 import torch
 
 from .geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix, validate_intrinsics
+from .utils import moved_names
 
 __all__ = [
     "DEPTH_SCALE",
@@ -38,16 +42,12 @@ __all__ = [
     "read_tum_poses",
     "write_tum_poses",
     "Frame",
-    "Sequence",
+    "SequenceFolder",
     "read_sequence",
     "write_sequence",
     "SequenceWriter",
     "find_sequences",
-    "read_kitti_velodyne",
-    "read_kitti_calib",
-    "KittiCalib",
     "atomic_write",
-    "read_nyuv2_labeled",
 ]
 
 DEPTH_SCALE = 256.0
@@ -296,7 +296,7 @@ def _stem_mismatch(name_a: str, a: dict, name_b: str, b: dict) -> str:
     return "; ".join(msg)
 
 
-class Sequence:
+class SequenceFolder:
     """A sequence folder opened for reading. Use :func:`read_sequence`.
 
     Attributes:
@@ -353,7 +353,7 @@ class Sequence:
 
     def __repr__(self) -> str:
         h, w = self.image_size
-        return f"Sequence({str(self.root)!r}, frames={len(self)}, size={w}x{h}, poses={self.poses is not None}, gt={self.has_gt})"
+        return f"SequenceFolder({str(self.root)!r}, frames={len(self)}, size={w}x{h}, poses={self.poses is not None}, gt={self.has_gt})"
 
     def _check_size(self, arr: np.ndarray, path: Path) -> np.ndarray:
         if arr.shape[:2] != self.image_size:
@@ -380,9 +380,9 @@ class Sequence:
         return self.poses[i]
 
 
-def read_sequence(path: str | os.PathLike) -> Sequence:
+def read_sequence(path: str | os.PathLike) -> SequenceFolder:
     """Open a sequence folder, checking layout, stems, intrinsics, image size and pose count."""
-    return Sequence(path)
+    return SequenceFolder(path)
 
 
 class SequenceWriter:
@@ -471,87 +471,12 @@ def find_sequences(root: str | os.PathLike) -> list[Path]:
     return found
 
 
-# ----------------------------------------------------------------------------- KITTI raw
+# ----------------------------------------------------------------------------- moved names (one release)
 
-
-def read_kitti_velodyne(path: str | os.PathLike) -> np.ndarray:
-    """Read a KITTI Velodyne scan (``.bin``: float32 records ``x, y, z, reflectance``).
-
-    Returns:
-        (N, 4) float32; x, y, z in metres in the Velodyne frame (x forward, y left, z up).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"velodyne scan not found: {path}")
-    raw = np.fromfile(path, dtype="<f4")
-    if raw.size % 4:
-        raise ValueError(f"{path}: {raw.size} float32 values is not a multiple of 4 (x, y, z, reflectance); truncated file?")
-    return raw.reshape(-1, 4)
-
-
-def _read_calib_file(path: Path) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        raise FileNotFoundError(f"KITTI calibration file not found: {path}")
-    out = {}
-    for line in path.read_text().splitlines():
-        key, sep, value = line.partition(":")
-        if not sep:
-            continue
-        try:
-            out[key.strip()] = np.array(value.split(), dtype=np.float64)
-        except ValueError:
-            pass  # e.g. calib_time
-    return out
-
-
-def _need(calib: dict, key: str, size: int, path: Path) -> np.ndarray:
-    if key not in calib or calib[key].size != size:
-        raise ValueError(f"{path}: missing or malformed entry {key!r} (expected {size} numbers)")
-    return calib[key]
-
-
-@dataclass
-class KittiCalib:
-    """Rectified camera-2 calibration of a KITTI raw drive."""
-
-    K: np.ndarray  # (3, 3) rectified camera-2 intrinsics (P_rect_02[:, :3])
-    T_cam2_velo: np.ndarray  # (4, 4) Velodyne -> rectified camera 2
-    image_size: tuple[int, int]  # (H, W) of the rectified images (S_rect_02)
-
-
-def read_kitti_calib(cam_to_cam_file: str | os.PathLike, velo_to_cam_file: str | os.PathLike, camera: int = 2) -> KittiCalib:
-    """Intrinsics and LiDAR extrinsics of a rectified KITTI camera (default: camera 2, left colour).
-
-    KITTI projects a Velodyne point by ``x = P_rect_0c @ R_rect_00 @ T_cam0_velo @ X``. With
-    ``P_rect_0c = K [I | t]`` (``t = K^{-1} P[:, 3]``, the baseline from rectified camera 0) this is
-    ``x = K @ (T_camc_velo @ X)[:3]`` with ``T_camc_velo = [I | t] @ R_rect_00 @ T_cam0_velo``.
-
-    Args:
-        cam_to_cam_file: ``calib_cam_to_cam.txt`` of the drive's date.
-        velo_to_cam_file: ``calib_velo_to_cam.txt``.
-        camera: 2 or 3 (colour), or 0/1 (grey).
-    """
-    p1, p2 = Path(cam_to_cam_file), Path(velo_to_cam_file)
-    c2c, v2c = _read_calib_file(p1), _read_calib_file(p2)
-    P = _need(c2c, f"P_rect_0{camera}", 12, p1).reshape(3, 4)
-    R_rect = np.eye(4)
-    R_rect[:3, :3] = _need(c2c, "R_rect_00", 9, p1).reshape(3, 3)
-    size = _need(c2c, f"S_rect_0{camera}", 2, p1)
-    T_cam0_velo = np.eye(4)
-    T_cam0_velo[:3, :3] = _need(v2c, "R", 9, p2).reshape(3, 3)
-    T_cam0_velo[:3, 3] = _need(v2c, "T", 3, p2)
-    K = P[:, :3].copy()
-    validate_intrinsics(K, name=f"{p1}:P_rect_0{camera}")
-    T_baseline = np.eye(4)
-    T_baseline[:3, 3] = np.linalg.solve(K, P[:, 3])
-    return KittiCalib(K=K, T_cam2_velo=T_baseline @ R_rect @ T_cam0_velo, image_size=(int(size[1]), int(size[0])))
-
-
-def read_nyuv2_labeled(path: str | os.PathLike, indices=None):
-    """NYUv2's official labeled ``.mat`` (v7.3, HDF5): yields ``{"rgb": (480,640,3) uint8, "depth": (480,640) float32}``.
-
-    See :func:`selfdeco_lite.real_data.read_nyuv2_labeled` (MATLAB's transposed axes are undone there).
-    """
-    from .real_data import read_nyuv2_labeled as _read
-
-    return _read(path, indices=indices)
+__getattr__ = moved_names(__name__, {
+    "Sequence": "io:SequenceFolder",
+    "read_kitti_velodyne": "datasets.kitti:read_kitti_velodyne",
+    "read_kitti_calib": "datasets.kitti:read_kitti_calib",
+    "KittiCalib": "datasets.kitti:KittiCalib",
+    "read_nyuv2_labeled": "datasets.nyuv2:read_nyuv2_labeled",
+})

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .utils import PROGRESS_ENV
+
 __all__ = ["setup", "seed_everything", "LIVE", "course_dir", "live_data", "live_config", "live_run"]
 
 
@@ -46,7 +48,7 @@ def setup(seed: int = 0, threads: int = 1, figsize: tuple[float, float] = (8.0, 
                                 "image.interpolation": "nearest", "axes.titlesize": 10})
     np.set_printoptions(precision=4, suppress=True, linewidth=100)
     torch.set_printoptions(precision=4, sci_mode=False, linewidth=100)
-    os.environ["SELFDECO_PROGRESS"] = "0"
+    os.environ[PROGRESS_ENV] = "0"
     try:  # show returned Figures as PNG from the first one on
         from IPython import get_ipython
 
@@ -72,8 +74,9 @@ def _code_fingerprint() -> str:
     import hashlib
 
     h = hashlib.sha256()
-    for f in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(f.name.encode() + f.read_bytes())
+    root = Path(__file__).parent
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode() + f.read_bytes())
     return h.hexdigest()[:12]
 
 
@@ -88,7 +91,7 @@ def live_data(root: str | Path | None = None, progress: bool = False) -> Path:
     """The live run's rooms under ``root`` (default :func:`course_dir`): ``train/`` (2 sequences with a PnP
     pose cache, XFeat) and ``val/`` (1 held-out sequence with ``gt/``). Written once, reused after.
     Returns ``root``."""
-    from . import pose, synthetic
+    from . import pose_cache, synthetic
 
     root = Path(root) if root is not None else course_dir()
     L = LIVE
@@ -97,7 +100,7 @@ def live_data(root: str | Path | None = None, progress: bool = False) -> Path:
                                           frames=L["frames"], width=L["width"], height=L["height"])
         synthetic.write_synthetic(root / "val" / "seq_000", seed=L["val_seed"], frames=L["val_frames"],
                                   width=L["width"], height=L["height"])
-        pose.precompute_poses(root / "train", progress=progress)
+        pose_cache.precompute_poses(root / "train", progress=progress)
         (root / "train" / ".complete").write_text("written by selfdeco_lite.nb.live_data\n")
     return root
 

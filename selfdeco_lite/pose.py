@@ -1,4 +1,6 @@
-"""Relative pose between adjacent frames from keypoints, sparse depth and PnP-RANSAC (notebook 02).
+"""Relative pose between adjacent frames from keypoints, sparse depth and PnP-RANSAC.
+
+Notebook: 02_keypoints_pnp_ransac.
 
 SelfDeco does not learn a pose network: it matches keypoints between the target frame ``t`` and a
 source frame ``s``, lifts the target keypoints to 3-D with the target's sparse depth and solves
@@ -21,8 +23,8 @@ starting with one of :data:`FAILURE_REASONS`. A failed pose is never replaced by
 al. 2019's loader does that and also swaps the target in as the source, so such a pair adds a zero loss:
 silently dropped rather than flagged; here the photometric term skips it and the count is logged).
 
-:func:`precompute_poses` caches the poses of a whole dataset (``python -m selfdeco_lite poses``) so that
-training never recomputes them; :func:`read_pose_cache` reads them back.
+:func:`selfdeco_lite.pose_cache.precompute_poses` caches the poses of a whole dataset (``python -m
+selfdeco_lite poses``) so that training never recomputes them; ``pose_cache.read_pose_cache`` reads them back.
 
 Convention: ``T_s_t`` (4, 4) maps target-frame points into the source frame, ``X_s = T_s_t X_t``
 (the paper's ``T_{t->s}``); pixels ``(u, v)`` with the top-left pixel centre at ``(0, 0)``.
@@ -30,21 +32,16 @@ Convention: ``T_s_t`` (4, 4) maps target-frame points into the source frame, ``X
 
 from __future__ import annotations
 
-import argparse
-import hashlib
-import json
 import os
-import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
 
 from . import keypoints as kp
 from .geometry import validate_intrinsics
-from .io import atomic_write, find_sequences, read_sequence
+from .utils import moved_names
 
 __all__ = [
     "FAILURE_REASONS",
@@ -61,13 +58,6 @@ __all__ = [
     "translation_error_m",
     "PoseStats",
     "evaluate_poses",
-    "pose_cache_path",
-    "sequence_fingerprint",
-    "precompute_poses",
-    "PoseCache",
-    "read_pose_cache",
-    "add_cli",
-    "cli_poses",
 ]
 
 FAILURE_REASONS = ("too few matches", "too few 3-D points", "too few inliers", "degenerate")
@@ -79,8 +69,6 @@ PNP_METHODS = ("epnp", "sqpnp", "magsac")
 RADIUS_DIVISOR = 45.0
 """Default lifting radius = long image side / this (see :attr:`PoseOptions.radius`)."""
 
-CACHE_FORMAT = "selfdeco_lite.pose_cache"
-CACHE_VERSION = 1
 
 
 # ----------------------------------------------------------------------------- options and result
@@ -111,13 +99,16 @@ class PoseOptions:
             than this fraction, ``(max - min) / min`` (it sits on a depth edge and could take either
             side's depth); ``None`` keeps it.
 
-    PnP-RANSAC (``cv2.solvePnPRansac``, fixed internal seed, so deterministic):
+    PnP-RANSAC (``cv2.solvePnPRansac``):
         pnp: the robust solver, one of :data:`PNP_METHODS`: ``"epnp"`` (classic RANSAC, EPnP on minimal
             sets), ``"sqpnp"`` (classic RANSAC, SQPnP hypotheses), ``"magsac"`` (OpenCV's USAC with
             MAGSAC++ scoring and local optimisation, ``cv2.USAC_MAGSAC``).
         ransac_threshold: inlier reprojection error in pixels (of this image size).
         ransac_iterations: maximum number of hypotheses.
         ransac_confidence: stop early once the best model is this likely to be right.
+        seed: RANSAC's random seed. OpenCV's random generator is process-wide state, so every solve sets
+            it (``cv2.setRNGSeed(seed)``, and USAC's ``randomGeneratorState``) right before sampling: the
+            same inputs and seed give the same pose whatever ran before. This changes OpenCV's global RNG.
         refine: Levenberg-Marquardt refinement on the inliers (``cv2.solvePnPRefineLM``) and one
             re-selection of the inliers with the refined pose.
 
@@ -147,6 +138,7 @@ class PoseOptions:
     ransac_threshold: float = 1.0
     ransac_iterations: int = 1000
     ransac_confidence: float = 0.999
+    seed: int = 0
     refine: bool = True
     min_matches: int = 20
     min_points_3d: int = 12
@@ -167,6 +159,7 @@ class PoseOptions:
             ("max_rotation_deg", 0 < self.max_rotation_deg <= 180),
             ("max_depth_spread", self.max_depth_spread is None or self.max_depth_spread >= 0),
             ("ratio", self.ratio is None or 0 < self.ratio <= 1), ("pnp", self.pnp in PNP_METHODS),
+            ("seed", isinstance(self.seed, int) and 0 <= self.seed < 2**31),
         ]
         for name, good in checks:
             if not good:
@@ -183,7 +176,13 @@ class PoseOptions:
         return cls(**{**base, **overrides})
 
     def to_json(self) -> dict:
+        """The options as a JSON-ready dict (what the pose cache stores)."""
         return asdict(self)
+
+    @classmethod
+    def json_defaults(cls, stored: dict) -> dict:
+        """``stored`` options (from a cache) completed with today's defaults for fields added since."""
+        return {**cls().to_json(), **stored}
 
 
 @dataclass
@@ -340,13 +339,13 @@ can stop a few 1e-5 degrees short of the optimum when started from MAGSAC's weig
 
 def _ransac(X: np.ndarray, x: np.ndarray, K: np.ndarray, opt: PoseOptions):
     """``cv2.solvePnPRansac`` with the solver of ``opt.pnp``: ``(found, rvec, tvec, inliers or None)``."""
-    cv2.setRNGSeed(0)
+    cv2.setRNGSeed(opt.seed)  # see PoseOptions.seed: OpenCV's RNG is global; each solve reseeds it
     if opt.pnp == "magsac":
         params = cv2.UsacParams()
         params.sampler, params.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MAGSAC
         params.loMethod, params.final_polisher = cv2.LOCAL_OPTIM_SIGMA, cv2.MAGSAC
         params.threshold, params.confidence = opt.ransac_threshold, opt.ransac_confidence
-        params.maxIterations, params.randomGeneratorState = opt.ransac_iterations, 0
+        params.maxIterations, params.randomGeneratorState = opt.ransac_iterations, opt.seed
         try:
             found, _, rvec, tvec, inl = cv2.solvePnPRansac(X, x, K, np.zeros(0), params=params)
         except cv2.error:  # USAC raises on hopeless inputs instead of returning False
@@ -367,7 +366,7 @@ def pose_from_correspondences(pts3d_t: np.ndarray, pts2d_s: np.ndarray, K: np.nd
 
     Solves :math:`\\min_{R,t} \\sum_i \\rho(\\| \\pi(K (R X_i + t)) - x_i \\|)` robustly:
     ``cv2.solvePnPRansac`` (EPnP hypotheses from minimal sets, ``ransac_threshold`` px,
-    ``ransac_iterations``, ``ransac_confidence``; OpenCV seeds its RANSAC RNG the same way every call,
+    ``ransac_iterations``, ``ransac_confidence``; the RNG is reseeded with ``seed`` before every solve,
     so equal inputs give equal outputs), then LM refinement on the inliers and one re-selection
     of inliers (within the threshold and in front of the camera), then the acceptance checks of
     :class:`PoseOptions` (counts, finite, plausible size, spread, :func:`pose_uncertainty_px`).
@@ -440,7 +439,8 @@ def estimate_pose_from_features(feat_t: kp.Features, feat_s: kp.Features, sparse
                                 options: PoseOptions | None = None, **overrides) -> PoseEstimate:
     """:func:`estimate_pose` on features already computed (e.g. one detection per frame for two pairs)."""
     opt = PoseOptions.make(options, **overrides)
-    matches = kp.match_features(feat_t, feat_s, ratio=opt.ratio, mutual=opt.mutual, exact=opt.exact_matching)
+    matches = kp.match_features(feat_t, feat_s, ratio=opt.ratio, mutual=opt.mutual, exact=opt.exact_matching,
+                                 seed=opt.seed)
     nm = len(matches)
     if nm < opt.min_matches:
         return _fail(f"too few matches: {nm} < min_matches={opt.min_matches}", nm, 0)
@@ -557,268 +557,14 @@ def evaluate_poses(estimates: Sequence[PoseEstimate | np.ndarray | None], T_gt: 
                      q(pct, 50))
 
 
-# ----------------------------------------------------------------------------- pre-computation and cache
+# ----------------------------------------------------------------------------- moved names (one release)
 
-
-def pose_cache_path(seq_dir: str | os.PathLike, method: str = kp.DEFAULT_METHOD) -> Path:
-    """``<seq_dir>/poses_pnp_<method>.json``."""
-    if method not in kp.METHODS:
-        raise ValueError(f"method: expected one of {kp.METHODS}, got {method!r}")
-    return Path(seq_dir) / f"poses_pnp_{method}.json"
-
-
-def _frame_files(folder: Path) -> list[tuple[str, int]]:
-    return [(p.name, p.stat().st_size) for p in sorted(folder.iterdir())
-            if p.suffix.lower() in (".png", ".jpg", ".jpeg") and not p.name.startswith(".")]
-
-
-def sequence_fingerprint(seq_dir: str | os.PathLike) -> str:
-    """sha256 over the names and byte sizes of ``rgb/`` and ``sparse/`` files and ``intrinsics.txt``'s text.
-
-    It changes when frames are added, removed, renamed or re-encoded, or K changes, and survives
-    copying the folder (no modification times). An in-place edit that keeps every size is not seen:
-    use ``overwrite=True`` then.
-    """
-    root = Path(seq_dir)
-    desc = {"rgb": _frame_files(root / "rgb"), "sparse": _frame_files(root / "sparse"),
-            "intrinsics": (root / "intrinsics.txt").read_text().split()}
-    return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
-
-
-def _progress_enabled(progress: bool) -> bool:
-    return bool(progress) and os.environ.get("SELFDECO_PROGRESS", "1") != "0"
-
-
-def _pair_key(stem: str, offset: int) -> str:
-    return f"{stem}:{offset:+d}"
-
-
-def _load_cache_json(path: Path) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: unreadable pose cache ({e}); delete it or pass overwrite=True") from None
-    if data.get("format") != CACHE_FORMAT or data.get("version") != CACHE_VERSION:
-        raise ValueError(f"{path}: not a version-{CACHE_VERSION} {CACHE_FORMAT} file")
-    return data
-
-
-def _write_cache_json(path: Path, data: dict) -> None:
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=1))
-
-
-def _pair_record(est: PoseEstimate, stem_t: str, stem_s: str, offset: int) -> dict:
-    return {"target": stem_t, "source": stem_s, "offset": int(offset), "ok": bool(est.ok),
-            "T_s_t": None if est.T_s_t is None else est.T_s_t.tolist(), "n_matches": est.n_matches,
-            "n_points_3d": est.n_points_3d, "n_inliers": est.n_inliers, "reason": est.reason,
-            "reproj_error_px": None if not np.isfinite(est.reproj_error_px) else round(est.reproj_error_px, 4),
-            "pose_std_px": None if not np.isfinite(est.pose_std_px) else round(est.pose_std_px, 4)}
-
-
-def _check_offsets(offsets: Sequence[int]) -> tuple[int, ...]:
-    offs = tuple(int(o) for o in offsets)
-    if not offs or any(o == 0 for o in offs) or len(set(offs)) != len(offs) or any(int(o) != o for o in offsets):
-        raise ValueError(f"offsets: expected distinct non-zero integers such as (-1, 1), got {tuple(offsets)}")
-    return offs
-
-
-def precompute_poses(data_root: str | os.PathLike, method: str = kp.DEFAULT_METHOD, offsets: Sequence[int] = (-1, 1),
-                     overwrite: bool = False, progress: bool = True, *, device: str = "cpu",
-                     weights: str | os.PathLike | None = None, options: PoseOptions | None = None,
-                     save_every: int = 50, **overrides) -> list[Path]:
-    """Estimate and cache ``T_s_t`` for every frame ``t`` and offset of every sequence under ``data_root``.
-
-    For each sequence folder (:func:`selfdeco_lite.io.find_sequences`) and each frame ``t`` with a
-    source ``s = t + offset`` inside the sequence, runs :func:`estimate_pose` (one detection per
-    frame, reused by its pairs) and writes ``<seq>/poses_pnp_<method>.json``
-    (:func:`pose_cache_path`) holding the method, options, offsets, the inputs' fingerprint
-    (:func:`sequence_fingerprint`) and one record per pair: stems, ``ok``, ``T_s_t`` (nested lists
-    or ``null``), counts and reason.
-
-    Resumable: the file is rewritten atomically every ``save_every`` pairs and at the end, and pairs
-    already in a cache with the same method, options and fingerprint are skipped; new offsets are
-    added to an existing cache. A cache made from other inputs or options is an error unless
-    ``overwrite=True`` (which recomputes everything).
-
-    Args:
-        data_root: a sequence folder or a folder of them.
-        method: keypoint method (default ``"xfeat"``).
-        offsets: source offsets, e.g. ``(-1, 1)`` for the previous and next frames.
-        overwrite: recompute and replace existing caches.
-        progress: tqdm bar per sequence (also off when the environment has ``SELFDECO_PROGRESS=0``).
-        device, weights, options, overrides: as in :func:`estimate_pose`.
-        save_every: pairs between checkpoints.
-
-    Returns:
-        The cache files written, one per sequence.
-    """
-    from tqdm import tqdm
-
-    offs = _check_offsets(offsets)
-    opt = PoseOptions.make(options, **overrides)
-    seqs = find_sequences(data_root)
-    if not seqs:
-        raise FileNotFoundError(f"data_root: no sequence folders (intrinsics.txt + rgb/) under {data_root}")
-    written = []
-    for seq_dir in seqs:
-        seq = read_sequence(seq_dir)
-        path = pose_cache_path(seq_dir, method)
-        fp = sequence_fingerprint(seq_dir)
-        header = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "method": method, "options": opt.to_json(),
-                  "fingerprint": fp, "stems": list(seq.stems)}
-        pairs: dict[str, dict] = {}
-        if path.exists() and not overwrite:
-            old = _load_cache_json(path)
-            stale = [k for k in ("method", "options", "fingerprint") if old.get(k) != header[k]]
-            if stale:
-                raise ValueError(f"{path}: existing pose cache differs in {stale} from this run (the data or the "
-                                 "options changed); pass overwrite=True (--overwrite) to recompute it")
-            pairs = {_pair_key(p["target"], p["offset"]): p for p in old["pairs"]}
-        all_offsets = sorted(set(offs) | {p["offset"] for p in pairs.values()})
-        todo = [(t, o) for t in range(len(seq)) for o in offs
-                if 0 <= t + o < len(seq) and _pair_key(seq.stems[t], o) not in pairs]
-
-        def save(complete: bool) -> None:
-            records = sorted(pairs.values(), key=lambda p: (p["target"], p["offset"]))
-            _write_cache_json(path, {**header, "offsets": all_offsets, "complete": complete, "pairs": records})
-
-        feats: dict[int, kp.Features] = {}
-        frames: dict[int, object] = {}
-        span = max(abs(o) for o in offs)
-        bar = tqdm(todo, desc=f"poses {seq.name}", unit="pair", disable=not _progress_enabled(progress))
-        for k, (t, o) in enumerate(bar):
-            for i in (t, t + o):
-                if i not in feats:
-                    frames[i] = seq.frame(i)
-                    feats[i] = kp.detect_and_describe(frames[i].rgb, method, opt.max_keypoints, device=device,
-                                                      weights=weights, **opt.detector)
-            est = estimate_pose_from_features(feats[t], feats[t + o], frames[t].sparse, seq.K, opt)
-            pairs[_pair_key(seq.stems[t], o)] = _pair_record(est, seq.stems[t], seq.stems[t + o], o)
-            for i in [i for i in feats if i < t - span]:  # frames no later pair needs
-                feats.pop(i)
-                frames.pop(i)
-            if (k + 1) % save_every == 0:
-                save(complete=False)
-        bar.close()
-        save(complete=True)
-        written.append(path)
-    return written
-
-
-@dataclass
-class PoseCache:
-    """Poses of one sequence read from its cache (:func:`read_pose_cache`); arrays for training.
-
-    Attributes:
-        stems: (N,) frame stems.
-        offsets: (M,) source offsets; column ``j`` of the arrays is source ``t + offsets[j]``.
-        T_s_t: (N, M, 4, 4) float64 target -> source poses, NaN where not valid.
-        valid: (N, M) bool: the pair exists (source inside the sequence) and its pose is ok.
-        n_inliers: (N, M) int (0 where there is no pair).
-        reasons: ``{(t, offset): reason}`` of the failed pairs.
-        method, options: how the poses were made.
-    """
-
-    stems: list[str]
-    offsets: tuple[int, ...]
-    T_s_t: np.ndarray
-    valid: np.ndarray
-    n_inliers: np.ndarray
-    reasons: dict
-    method: str
-    options: dict
-
-    def pose(self, t: int, offset: int) -> np.ndarray | None:
-        """``T_s_t`` (4, 4) of frame ``t`` and ``offset``, or ``None`` when that pose failed or does not exist."""
-        j = self.offsets.index(offset)
-        return self.T_s_t[t, j].copy() if self.valid[t, j] else None
-
-
-def read_pose_cache(seq_dir: str | os.PathLike, method: str = kp.DEFAULT_METHOD, offsets: Sequence[int] | None = None,
-                    check_fingerprint: bool = True) -> PoseCache:
-    """Read the cached poses of one sequence folder (written by :func:`precompute_poses`).
-
-    Args:
-        seq_dir: the sequence folder.
-        method: which cache (``poses_pnp_<method>.json``).
-        offsets: the offsets to return (default: every offset in the cache).
-        check_fingerprint: recompute :func:`sequence_fingerprint` and refuse a stale cache.
-
-    Raises:
-        FileNotFoundError: no cache (the message says how to make one).
-        ValueError: stale (inputs changed), incomplete, or lacking a requested offset.
-    """
-    path = pose_cache_path(seq_dir, method)
-    if not path.is_file():
-        raise FileNotFoundError(f"pose cache not found: {path}; make it with "
-                                f"`python -m selfdeco_lite poses {Path(seq_dir).parent} --method {method}`")
-    data = _load_cache_json(path)
-    if check_fingerprint and data["fingerprint"] != sequence_fingerprint(seq_dir):
-        raise ValueError(f"{path}: stale pose cache: the frames or intrinsics of {seq_dir} changed since it was written; "
-                         "recompute it with `python -m selfdeco_lite poses ... --overwrite`")
-    offs = tuple(data["offsets"]) if offsets is None else _check_offsets(offsets)
-    missing = sorted(set(offs) - set(data["offsets"]))
-    if missing:
-        raise ValueError(f"{path}: no poses for offsets {missing} (the cache has {data['offsets']}); run "
-                         f"`python -m selfdeco_lite poses ... --offsets {' '.join(map(str, offs))}`")
-    stems = list(data["stems"])
-    n, m = len(stems), len(offs)
-    T = np.full((n, m, 4, 4), np.nan)
-    valid = np.zeros((n, m), dtype=bool)
-    n_inl = np.zeros((n, m), dtype=np.int64)
-    index = {s: i for i, s in enumerate(stems)}
-    col = {o: j for j, o in enumerate(offs)}
-    seen = np.zeros((n, m), dtype=bool)
-    reasons = {}
-    for p in data["pairs"]:
-        if p["offset"] not in col:
-            continue
-        i, j = index[p["target"]], col[p["offset"]]
-        seen[i, j] = True
-        n_inl[i, j] = p["n_inliers"]
-        if p["ok"]:
-            T[i, j], valid[i, j] = np.asarray(p["T_s_t"], dtype=np.float64), True
-        else:
-            reasons[(i, p["offset"])] = p["reason"]
-    expected = np.array([[0 <= i + o < n for o in offs] for i in range(n)]).reshape(n, m)
-    if (expected & ~seen).any():
-        i, j = np.argwhere(expected & ~seen)[0]
-        raise ValueError(f"{path}: incomplete pose cache ({int((expected & ~seen).sum())} pairs missing, e.g. frame "
-                         f"{stems[i]} offset {offs[j]:+d}); resume it with `python -m selfdeco_lite poses ...`")
-    return PoseCache(stems, offs, T, valid, n_inl, reasons, data["method"], data["options"])
-
-
-# ----------------------------------------------------------------------------- command line
-
-
-def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``poses DATA [--method xfeat] [--offsets -1 1] ...`` to a CLI; its handler is :func:`cli_poses`."""
-    p = subparsers.add_parser(
-        "poses", help="pre-compute relative poses (keypoints + PnP-RANSAC on sparse depth) for training",
-        description="Estimate T_s_t for every frame and offset of every sequence folder under DATA and cache them in "
-                    "<seq>/poses_pnp_<method>.json (resumable; training reads the cache).")
-    p.add_argument("data", type=Path, help="a sequence folder or a folder of them")
-    p.add_argument("--method", choices=kp.METHODS, default=kp.DEFAULT_METHOD, help="keypoints (default: %(default)s)")
-    p.add_argument("--offsets", type=int, nargs="+", default=[-1, 1], help="source offsets (default: -1 1)")
-    p.add_argument("--max-keypoints", type=int, default=kp.DEFAULT_MAX_KEYPOINTS, help="per image (default: %(default)s)")
-    p.add_argument("--weights", type=Path, default=None, help="weights file (required for r2d2: r2d2_WASF_N16.pt)")
-    p.add_argument("--device", default="cpu", help="torch device for xfeat / r2d2 (default: cpu)")
-    p.add_argument("--overwrite", action="store_true", help="recompute existing caches")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cli_poses)
-    return p
-
-
-def cli_poses(args: argparse.Namespace) -> int:
-    """Handler of ``poses``: runs :func:`precompute_poses` and prints one summary line per sequence."""
-    t0 = time.perf_counter()
-    paths = precompute_poses(args.data, method=args.method, offsets=args.offsets, overwrite=args.overwrite,
-                             progress=not args.quiet, device=args.device, weights=args.weights,
-                             max_keypoints=args.max_keypoints)
-    for path in paths:
-        cache = read_pose_cache(path.parent, args.method, check_fingerprint=False)
-        exists = np.array([[0 <= i + o < len(cache.stems) for o in cache.offsets] for i in range(len(cache.stems))])
-        print(f"{path}: {int(cache.valid.sum())}/{int(exists.sum())} poses ok")
-    print(f"done in {time.perf_counter() - t0:.1f} s")
-    return 0
+__getattr__ = moved_names(__name__, {
+    "CACHE_FORMAT": "pose_cache:CACHE_FORMAT",
+    "CACHE_VERSION": "pose_cache:CACHE_VERSION",
+    "pose_cache_path": "pose_cache:pose_cache_path",
+    "sequence_fingerprint": "pose_cache:sequence_fingerprint",
+    "precompute_poses": "pose_cache:precompute_poses",
+    "PoseCache": "pose_cache:PoseCache",
+    "read_pose_cache": "pose_cache:read_pose_cache",
+})

@@ -15,7 +15,6 @@ checks the checksum and that the shipped weights reproduce the recorded metrics.
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import time
@@ -24,7 +23,7 @@ from pathlib import Path
 import torch
 
 from . import io, synthetic
-from .keypoints import sha256_file
+from .utils import markdown_table, sha256_file
 
 __all__ = ["RECIPE", "WEIGHTS", "CARD", "path", "card", "load", "verify", "evaluation_rooms", "evaluate_rooms",
            "export", "build"]
@@ -73,8 +72,8 @@ def verify() -> str:
 
 
 def load(device: str | torch.device = "cpu"):
-    """The shipped model as a :class:`selfdeco_lite.train.ModelPredictor` (checksum verified first)."""
-    from .train import ModelPredictor
+    """The shipped model as a :class:`selfdeco_lite.predict.ModelPredictor` (checksum verified first)."""
+    from .predict import ModelPredictor
 
     verify()
     return ModelPredictor(WEIGHTS, device)
@@ -97,7 +96,7 @@ def evaluate_rooms(predictors: dict, data: str | Path, far_radius: float = RECIP
 def export(checkpoint: str | Path, out: str | Path = WEIGHTS) -> Path:
     """Write a trainer checkpoint's network as float16 weights + config (no optimiser state), atomically.
 
-    :func:`selfdeco_lite.train.load_model` reads it like any checkpoint (weights cast back to float32).
+    :func:`selfdeco_lite.predict.load_model` reads it like any checkpoint (weights cast back to float32).
     """
     from .train import load_checkpoint
 
@@ -123,8 +122,6 @@ def _git_commit() -> str:
 
 
 def _card_markdown(c: dict) -> str:
-    from .evaluate import markdown_table
-
     rows = [{"method": k, **{m: f"{v[m]:.3f}" for m in ("rmse", "mae", "delta1", "rmse_far")},
              "rmse / nearest": f"{v['rmse'] / c['metrics']['nearest fill']['rmse']:.3f}"}
             for k, v in c["metrics"].items()]
@@ -166,8 +163,9 @@ def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), st
           threads: int = 2, progress: bool = True, command: str = "make pretrained") -> dict:
     """Synthesise -> PnP poses -> train -> export float16 -> evaluate -> model card. Returns the card."""
     from .evaluate import make_predictor
-    from .pose import precompute_poses, read_pose_cache
-    from .train import ModelPredictor, Trainer, load_config
+    from .pose_cache import precompute_poses, read_pose_cache
+    from .predict import ModelPredictor
+    from .train import Trainer, load_config
 
     torch.set_num_threads(threads)
     out, work = Path(out), Path(work)
@@ -215,26 +213,3 @@ def _previous_seconds(work: Path) -> float:
     """Training seconds of an interrupted build (resumed runs add up)."""
     f = work / "train_seconds.txt"
     return float(f.read_text()) if f.is_file() else 0.0
-
-
-def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("pretrained", help="build the shipped synthetic-rooms model and its model card",
-                              description="Synthesise the rooms of pretrained.RECIPE, cache PnP poses, train the CPU "
-                                          "recipe self-supervised, export float16 weights and write the model card.")
-    p.add_argument("--out", type=Path, default=ROOT, help=f"weights and card folder (default {ROOT})")
-    p.add_argument("--work", type=Path, default=Path("runs/pretrained"),
-                   help="data and training run (default runs/pretrained; an interrupted build resumes)")
-    p.add_argument("--steps", type=int, default=None, help=f"training steps (default {RECIPE['steps']})")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.set_defaults(func=_cli)
-    return p
-
-
-def _cli(args: argparse.Namespace) -> int:
-    import sys
-
-    command = "python -m selfdeco_lite " + " ".join(sys.argv[1:]) if sys.argv[1:] else "make pretrained"
-    c = build(args.out, args.work, args.steps, args.threads, progress=not args.quiet, command=command)
-    print(_card_markdown(c))
-    return 0

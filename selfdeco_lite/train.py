@@ -21,6 +21,8 @@ N steps gives the same weights as 2N steps. A non-finite loss stops training wit
 Multi-GPU / multi-process: run the same command under ``torchrun --nproc_per_node=K``; the trainer
 joins the process group (nccl on CUDA, gloo on CPU), wraps the model in DistributedDataParallel,
 splits each epoch's shuffled order between ranks, and logs / checkpoints on rank 0 only.
+
+A trained checkpoint is used through :mod:`selfdeco_lite.predict`. Notebook: 07_training.
 """
 
 from __future__ import annotations
@@ -44,9 +46,11 @@ import torch.nn.functional as F
 
 from . import io
 from .data import AugmentConfig, SequenceDataset, collate
+from .model import RESNET_BLOCKS, VARIANTS
+from .utils import moved_names, progress_enabled
 
-__all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
-           "load_checkpoint", "build_model", "load_model", "ModelPredictor", "load_predictor"]
+__all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "DistEnv", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
+           "load_checkpoint", "build_model"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -74,8 +78,8 @@ class TrainConfig:
     val_data: str | None = _f(None, "sequence folders with gt/ for validation metrics (each epoch or --val-every)")
     mode: str = _f("self", "objective: self (SelfDeco), ma2019 (plain L1 photometric), supervised (L1 to gt/)",
                    choices=("self", "ma2019", "supervised"))
-    variant: str = _f("2es-1dp", "network variant (paper Fig. 6)", choices=("1e-1d", "2e-1d", "2es-1d", "2es-1dp"))
-    encoder: str = _f("resnet34", "RGB encoder", choices=("resnet18", "resnet34"))
+    variant: str = _f("2es-1dp", "network variant (paper Fig. 6)", choices=VARIANTS)
+    encoder: str = _f("resnet34", "RGB encoder", choices=tuple(RESNET_BLOCKS))
     width: float = _f(1.0, "channel width multiplier of the whole network, e.g. 0.25 on a CPU")
     min_depth: float = _f(0.1, "network output range, metres")
     max_depth: float = _f(10.0, "network output range, metres (about 10 indoors, 90 for KITTI)")
@@ -91,9 +95,10 @@ class TrainConfig:
     outside_bound: float | None = _f(None, "with a prior, outside the hull of the points: none = predict depth freely "
                                      "(from init_depth), a number = also a correction of the fill, up to exp(this)")
     imagenet_weights: str | None = _f(None, "torchvision-format ResNet state dict to initialise the RGB encoder")
-    size: tuple[int, int] | None = _f(None, "training size WxH (none: the stored size)", kind="size")
-    crop: tuple[int, int] | None = _f(None, "crop WxH after resizing: random when augmenting, centred otherwise "
-                                      "(none: no crop)", kind="size")
+    size: tuple[int, int] | None = _f(None, "training size, WxH on the command line, (H, W) in Python and config "
+                                      "files (none: the stored size)", kind="size")
+    crop: tuple[int, int] | None = _f(None, "crop after resizing, WxH on the command line, (H, W) in Python: random "
+                                      "when augmenting, centred otherwise (none: no crop)", kind="size")
     offsets: tuple[int, ...] = _f((-1, 1), "source frame offsets")
     pose: str = _f("pnp", "relative poses: the cached PnP poses (python -m selfdeco_lite poses DATA) or poses.txt",
                    choices=("pnp", "gt"))
@@ -124,6 +129,7 @@ class TrainConfig:
     val_every: int = _f(0, "steps between validations; 0: once per epoch")
     time_limit: float | None = _f(None, "seconds of training after which to stop and checkpoint (none: no limit)")
     progress: bool = _f(True, "progress bar", aliases=("--quiet",))
+    config_version: int = _f(2, "the conventions this config follows (2: sizes are (H, W)); not a flag", cli=False)
 
     def validate(self) -> None:
         from .baselines import FILLS
@@ -179,12 +185,35 @@ def resolve_recipe(recipe: str, device: str = "auto") -> str:
 
 _TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout")
 
+CONFIG_VERSION = 2
+"""Version 1 (before selfdeco_lite 0.2) stored ``size`` and ``crop`` as (W, H); version 2 stores (H, W)."""
+
+
+def upgrade_config(values: dict) -> dict:
+    """A config written by the library (a checkpoint's or a run's ``config.json``) in today's conventions.
+
+    Configs without ``config_version`` are version 1, whose ``size`` and ``crop`` are (W, H): they are flipped.
+    """
+    out = dict(values)
+    version = int(out.get("config_version", 1))
+    if version > CONFIG_VERSION:
+        raise ValueError(f"config_version {version} is newer than this library's {CONFIG_VERSION}; update selfdeco_lite")
+    if version == 1:
+        for key in ("size", "crop"):
+            if out.get(key) is not None:
+                out[key] = list(out[key])[::-1]
+    out["config_version"] = CONFIG_VERSION
+    return out
+
 
 def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[str] = (), default_recipe: str = "paper",
                 **overrides) -> TrainConfig:
     """A :class:`TrainConfig`: the dataclass defaults, then its recipe's values, then a ``.toml`` /
     ``.json`` file, then ``overrides`` (``None`` values ignored), then the fields named in ``clear``
     set to ``None`` (the command line's ``--field none``).
+
+    Sizes (``size``, ``crop``) are (H, W). A file that sets one needs ``config_version`` (2; 1 = the old
+    (W, H) order, converted), so an old file is never read with its axes swapped.
 
     The recipe is ``overrides["recipe"]``, else the file's ``recipe``, else ``default_recipe`` (the
     command line passes ``auto``); ``auto`` is
@@ -201,6 +230,11 @@ def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[st
             values = tomllib.loads(path.read_text())
         else:
             values = json.loads(path.read_text())
+        if "config_version" not in values and any(values.get(k) is not None for k in ("size", "crop")):
+            raise ValueError(f"{path}: sizes in config files are (H, W) since config_version 2, and this file has no "
+                             f"config_version, so its size / crop may be the old (W, H); write them as [H, W] and add "
+                             f"config_version = {CONFIG_VERSION} (or config_version = 1 to keep (W, H) values)")
+        values = upgrade_config(values) if "config_version" in values else values
     values.update({k: v for k, v in overrides.items() if v is not None})
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(values) - names)
@@ -308,17 +342,48 @@ def _save_checkpoint(path: Path, payload: dict) -> None:
 # ----------------------------------------------------------------------------- trainer
 
 
-class Trainer:
-    """Runs a :class:`TrainConfig`. ``Trainer(cfg).fit()``; ``resume=True`` continues ``RUN/checkpoint.pt``."""
+@dataclass(frozen=True)
+class DistEnv:
+    """This process's place in a multi-process run: ``rank`` of ``world_size`` processes, ``local_rank`` on its
+    machine (which GPU it uses). :meth:`from_env` reads what ``torchrun`` sets."""
 
-    def __init__(self, cfg: TrainConfig, resume: bool = False):
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.world_size >= 1 and 0 <= self.rank < self.world_size and self.local_rank >= 0):
+            raise ValueError(f"DistEnv: expected 0 <= rank < world_size and local_rank >= 0, got {self}")
+
+    @classmethod
+    def from_env(cls) -> DistEnv:
+        """``RANK``, ``WORLD_SIZE`` and ``LOCAL_RANK`` of the environment (torchrun's); a single process without."""
+        return cls(int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1")),
+                   int(os.environ.get("LOCAL_RANK", "0")))
+
+
+class Trainer:
+    """Runs a :class:`TrainConfig`. ``Trainer(cfg).fit()``; ``resume=True`` continues ``RUN/checkpoint.pt``.
+
+    Args:
+        cfg: the configuration (validated here).
+        resume: continue from ``cfg.out/checkpoint.pt``.
+        seed: the run's seed (default ``cfg.seed``; a value given here is written into the config). The trainer
+            seeds the process-wide generators of torch, NumPy and ``random`` with it (the network's initial
+            weights come from torch's), and derives the data order and augmentation from it.
+        dist_env: rank and world size (default :meth:`DistEnv.from_env`: torchrun's environment, else one process).
+    """
+
+    def __init__(self, cfg: TrainConfig, resume: bool = False, *, seed: int | None = None,
+                 dist_env: DistEnv | None = None):
+        if seed is not None:
+            cfg = dataclasses.replace(cfg, seed=int(seed))
         cfg.validate()
         self.cfg = cfg
         self.out = Path(cfg.out)
-        self.world = int(os.environ.get("WORLD_SIZE", "1"))
-        self.rank = int(os.environ.get("RANK", "0"))
-        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-        self.device = _device(cfg.device, local_rank)
+        env = DistEnv.from_env() if dist_env is None else dist_env
+        self.world, self.rank = env.world_size, env.rank
+        self.device = _device(cfg.device, env.local_rank)
         if self.world > 1 and not dist.is_initialized():
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         if self.device.type == "cuda":
@@ -473,7 +538,7 @@ class Trainer:
     def fit(self) -> dict:
         """Train until ``total_steps``; returns the last logged values."""
         cfg = self.cfg
-        show = cfg.progress and self.rank == 0 and os.environ.get("SELFDECO_PROGRESS", "1") != "0"
+        show = progress_enabled(cfg.progress) and self.rank == 0
         bar = None
         if show:
             from tqdm import tqdm
@@ -556,7 +621,7 @@ class Trainer:
             save_figure(training_curves(self.out / "log.csv", self.out / "val.csv"), self.out / "curves.png")
 
 
-def _no_pose(seq: io.Sequence, offsets) -> tuple[np.ndarray, np.ndarray]:
+def _no_pose(seq: io.SequenceFolder, offsets) -> tuple[np.ndarray, np.ndarray]:
     """Validation needs no poses: all flagged invalid."""
     n = len(seq)
     return np.tile(np.eye(4), (n, len(offsets), 1, 1)), np.zeros((n, len(offsets)), dtype=bool)
@@ -571,93 +636,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
             dist.destroy_process_group()
 
 
-# ----------------------------------------------------------------------------- inference
+# ----------------------------------------------------------------------------- moved names (one release)
 
-
-_ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": None, "prior_reach": 0.0}
-"""How the network was built before these config fields existed (older checkpoints lack them)."""
-
-
-def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu") -> torch.nn.Module:
-    """The trained network of a checkpoint (a path, or a dict from :func:`load_checkpoint`), in eval mode on ``device``."""
-    ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint, map_location=device)
-    saved = json.loads(ckpt["config"])
-    for key, before in _ARCHITECTURE_BEFORE.items():  # checkpoints written before the field existed
-        saved.setdefault(key, before)
-    cfg = TrainConfig(**{**saved, "imagenet_weights": None})
-    for key in _TUPLE_KEYS:
-        if getattr(cfg, key) is not None:
-            setattr(cfg, key, tuple(getattr(cfg, key)))
-    model = build_model(cfg)
-    model.load_state_dict(ckpt["model"])
-    return model.to(device).eval()
-
-
-class ModelPredictor:
-    """A trained model as an evaluation predictor: ``(rgb (H,W,3) uint8, sparse (H,W) m, K) -> depth (H,W)``.
-
-    The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
-    Density check: unnormalised sparse convolutions respond to the density of the input (measured pixels
-    per pixel), so e.g. training at 640x480 and evaluating 500 points on the 304x228 NYUv2 crop (4.4x
-    denser) is a different input distribution. The reference is the range seen in training (the
-    checkpoint's ``density`` = (min, max)), since the frames of one LiDAR sequence vary by up to 7x (a wall
-    close to the camera: the synthetic rooms' 2.5 %-17 %). A ``UserWarning`` is raised once, when the
-    *median* density of the inputs seen so far lies more than ``DENSITY_TOLERANCE`` outside that range,
-    from the ``MIN_INPUTS``-th input on; before that only a gross mismatch (``2 * DENSITY_TOLERANCE``) warns,
-    so that one unusual frame of the right kind of data does not.
-    """
-
-    DENSITY_TOLERANCE = 3.0
-    MIN_INPUTS = 5
-
-    def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
-        self.checkpoint = str(checkpoint)
-        self.device = torch.device(device)
-        ckpt = load_checkpoint(checkpoint, map_location=self.device)
-        self.model = load_model(ckpt, self.device)
-        self.train_density = self.density_range(ckpt.get("density"))
-        self._warned = False
-        self._densities: list[float] = []
-
-    @staticmethod
-    def density_range(stored: float | tuple[float, float] | None) -> tuple[float, float] | None:
-        """A checkpoint's ``density`` as (min, max); checkpoints before the range was stored hold the mean,
-        taken as mean/1.5 .. mean*1.5 (with the tolerance: the old 3x around the mean)."""
-        if stored is None:
-            return None
-        if isinstance(stored, (int, float)):
-            return stored / 1.5, stored * 1.5
-        lo, hi = stored
-        return float(lo), float(hi)
-
-    def _check_density(self, sparse: np.ndarray) -> None:
-        if self._warned or not self.train_density:
-            return
-        self._densities.append(float((np.asarray(sparse) > 0).mean()))
-        n, density = len(self._densities), float(np.median(self._densities))
-        tol = self.DENSITY_TOLERANCE * (1 if n >= self.MIN_INPUTS else 2)
-        lo, hi = self.train_density
-        if not lo / tol <= density <= hi * tol:
-            import warnings
-
-            self._warned = True
-            what = "the sparse input has" if n == 1 else f"the {n} sparse inputs so far have a median of"
-            warnings.warn(f"{self.checkpoint}: {what} {density:.2%} measured pixels, outside {tol:g}x the training "
-                          f"data's range {lo:.2%}-{hi:.2%}; the model was trained on a different density (another "
-                          "image size or sampling?) and may be off. Evaluate at the training geometry.",
-                          UserWarning, stacklevel=3)
-
-    @torch.no_grad()
-    def __call__(self, rgb: np.ndarray, sparse: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
-        self._check_density(sparse)
-        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float()[None].to(self.device) / 255.0
-        s = torch.from_numpy(np.ascontiguousarray(sparse, dtype=np.float32))[None, None].to(self.device)
-        return self.model(x, s)["depth"][0, 0].cpu().numpy()
-
-    def describe(self) -> str:
-        return f"checkpoint({self.checkpoint})"
-
-
-def load_predictor(checkpoint: str | Path, device: str | torch.device = "cpu") -> ModelPredictor:
-    """The extension point :func:`selfdeco_lite.evaluate.make_predictor` calls for ``--checkpoint``."""
-    return ModelPredictor(checkpoint, device)
+__getattr__ = moved_names(__name__, {
+    "load_model": "predict:load_model",
+    "ModelPredictor": "predict:ModelPredictor",
+    "load_predictor": "predict:load_predictor",
+})

@@ -1,24 +1,27 @@
 """Small helpers every module shares, written once: file digests, image -> tensor, ImageNet statistics,
 Markdown tables and the one progress switch.
 
-Progress bars have one name everywhere: a ``progress`` argument that is ``True``, ``False`` or ``None``
-(``None``: on unless the environment sets ``SELFDECO_PROGRESS=0``, which the notebooks do). Only
-:func:`progress_enabled` reads that variable.
+Progress bars have one name everywhere: a ``progress`` argument (``False`` switches the bar off; ``True`` or
+``None`` leave it on) and one process-wide off switch, the environment variable ``SELFDECO_PROGRESS=0`` (the
+notebooks set it, so their stored outputs hold no bars). Only :func:`progress_enabled` reads that variable.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import importlib
 import os
 import sys
-from collections.abc import Iterable, Sequence
+import warnings
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "PROGRESS_ENV", "file_digest", "sha256_file", "image_to_tensor",
-           "markdown_table", "progress_enabled", "progress"]
+           "markdown_table", "progress_enabled", "progress_bar", "renamed_kwargs", "moved_names"]
 
 #: Channel mean and standard deviation of ImageNet's RGB images in [0, 1] (torchvision's normalisation).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -87,14 +90,61 @@ def markdown_table(rows: Sequence[dict | Sequence], digits: int = 3, header: Seq
 
 
 def progress_enabled(progress: bool | None = None) -> bool:
-    """``progress`` if given, else on unless the environment sets ``SELFDECO_PROGRESS=0`` (notebooks do)."""
-    return bool(progress) if progress is not None else os.environ.get(PROGRESS_ENV, "1") != "0"
+    """Whether to draw a progress bar: not if ``progress`` is ``False`` or the environment has ``SELFDECO_PROGRESS=0``."""
+    return progress is not False and os.environ.get(PROGRESS_ENV, "1") != "0"
 
 
-def progress(iterable: Iterable | None = None, total: int | None = None, desc: str = "",
-             enabled: bool | None = None, **kw):
+def progress_bar(iterable: Iterable | None = None, total: int | None = None, desc: str = "",
+                 enabled: bool | None = None, **kw):
     """A tqdm bar on stderr, or a silent pass-through when :func:`progress_enabled` says no."""
     from tqdm import tqdm  # the text bar (tqdm.auto would want ipywidgets in notebooks)
 
     return tqdm(iterable, total=total, desc=desc, disable=not progress_enabled(enabled), file=sys.stderr,
                 dynamic_ncols=True, **kw)
+
+
+# ----------------------------------------------------------------------------- deprecations (one release)
+
+
+def renamed_kwargs(**renames: str) -> Callable:
+    """Decorator: accept old keyword names for one release, with a ``DeprecationWarning``.
+
+    ``@renamed_kwargs(show_progress="progress")`` maps ``f(show_progress=x)`` to ``f(progress=x)``.
+    """
+
+    def deco(fn: Callable) -> Callable:
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            for old, new in renames.items():
+                if old in kwargs:
+                    if new in kwargs:
+                        raise TypeError(f"{fn.__name__}: give {new!r}, not both {old!r} and {new!r}")
+                    warnings.warn(f"{fn.__name__}({old}=...) is deprecated; use {new}=...", DeprecationWarning,
+                                  stacklevel=2)
+                    kwargs[new] = kwargs.pop(old)
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    return deco
+
+
+def moved_names(module: str, moved: dict[str, str], homes: dict[str, str] | None = None) -> Callable[[str], object]:
+    """A module ``__getattr__`` that resolves names moved elsewhere, with a ``DeprecationWarning``.
+
+    ``moved`` maps an old name to ``"new.module:new_name"`` (package-relative, e.g.
+    ``"datasets.kitti:read_kitti_calib"``; ``"datasets.kitti"`` alone for a module). The target is imported
+    only when the old name is used, so a deprecated alias adds no import edge (and no cycle) to the package.
+    ``homes`` overrides the new home the warning names (for a shim module whose names moved to several places).
+    """
+
+    def __getattr__(name: str):
+        if name not in moved:
+            raise AttributeError(f"module {module!r} has no attribute {name!r}")
+        target, _, attr = moved[name].partition(":")
+        new = (homes or {}).get(name) or f"selfdeco_lite.{target}" + (f".{attr}" if attr else "")
+        warnings.warn(f"{module}.{name} is deprecated (moved); use {new}", DeprecationWarning, stacklevel=2)
+        mod = importlib.import_module(f"selfdeco_lite.{target}")
+        return getattr(mod, attr) if attr else mod
+
+    return __getattr__

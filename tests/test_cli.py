@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import io
+from selfdeco_lite import io, pose_cache
 from selfdeco_lite.cli import build_parser, main
 from selfdeco_lite.model import SelfDeco
 from selfdeco_lite.train import Trainer, load_checkpoint
@@ -70,7 +70,7 @@ def test_train_writes_a_checkpoint_with_a_state_dict(run, capsys):
     for name in ("config.json", "log.csv", "curves.png"):
         assert (run / name).is_file(), name
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["size"] == [64, 48] and cfg["pose"] == "gt" and cfg["steps"] == 2
+    assert cfg["size"] == [48, 64] and cfg["pose"] == "gt" and cfg["steps"] == 2
 
 
 def test_train_resume_continues(run, data_root, tmp_path, capsys):
@@ -101,11 +101,11 @@ def test_predict_rejects_mismatched_inputs(run, data_root, tmp_path, capsys):
     rgb = data_root / "seq_000" / "rgb" / "000000.png"
     code = main(["predict", "--checkpoint", str(run / "checkpoint.pt"), "--rgb", str(rgb), "--sparse", str(small),
                  "--out", str(tmp_path / "p.png")])
-    assert code == 2 and "--sparse" in capsys.readouterr().err
+    assert code == 1 and "--sparse" in capsys.readouterr().err
     seq = data_root / "seq_000"
     code = main(["predict", "--checkpoint", str(tmp_path / "none.pt"), "--rgb", str(seq / "rgb" / "000000.png"),
                  "--sparse", str(seq / "sparse" / "000000.png"), "--out", str(tmp_path / "p.png")])
-    assert code == 2 and "not found" in capsys.readouterr().err
+    assert code == 1 and "not found" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("source", ["checkpoint", "baseline"])
@@ -149,23 +149,18 @@ def test_top_level_help_lists_the_commands():
 
 
 def test_train_pnp_without_cache_fails_clearly(data_root, tmp_path, capsys):
-    try:
-        from selfdeco_lite.pose import read_pose_cache  # noqa: F401
-    except ImportError:
-        pytest.skip("selfdeco_lite.pose.read_pose_cache is not available yet")
     args = [a for a in TINY if a not in ("--pose", "gt")]
     code = main(["train", str(data_root), "--out", str(tmp_path / "run"), "--steps", "1", "--pose", "pnp",
                  "--method", "sift", *args])
     err = capsys.readouterr().err
-    assert code == 2 and "pose cache not found" in err and "python -m selfdeco_lite poses" in err
+    assert code == 1 and "pose cache not found" in err and "python -m selfdeco_lite poses" in err
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
 
 
 def test_train_with_cached_pnp_poses(data_root, tmp_path, capsys):
-    pose = pytest.importorskip("selfdeco_lite.pose")
     data = tmp_path / "data"
     shutil.copytree(data_root, data)
-    pose.precompute_poses(data, method="sift", progress=False)
+    pose_cache.precompute_poses(data, method="sift", progress=False)
     args = [a for a in TINY if a not in ("--pose", "gt")]
     code = main(["train", str(data), "--out", str(tmp_path / "run"), "--steps", "1", "--pose", "pnp",
                  "--method", "sift", *args])
@@ -175,7 +170,6 @@ def test_train_with_cached_pnp_poses(data_root, tmp_path, capsys):
 
 def test_the_poses_command_named_in_errors_exists(capsys):
     """The missing-cache message says to run ``python -m selfdeco_lite poses``: the CLI must have it."""
-    pytest.importorskip("selfdeco_lite.pose")
     with pytest.raises(SystemExit) as e:
         main(["poses", "--help"])
     assert e.value.code == 0 and "--method" in capsys.readouterr().out
@@ -194,11 +188,11 @@ def test_train_stops_on_a_non_finite_loss_with_exit_code_3(data_root, tmp_path, 
 
 
 def test_train_rejects_bad_settings(data_root, tmp_path, capsys):
-    assert main(["train", str(data_root), "--out", str(tmp_path / "a"), "--steps", "0", *TINY]) == 2
+    assert main(["train", str(data_root), "--out", str(tmp_path / "a"), "--steps", "0", *TINY]) == 1
     assert "positive" in capsys.readouterr().err
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"learning_rate": 1.0}))
-    assert main(["train", str(data_root), "--out", str(tmp_path / "b"), "--config", str(bad), *TINY]) == 2
+    assert main(["train", str(data_root), "--out", str(tmp_path / "b"), "--config", str(bad), *TINY]) == 1
     assert "learning_rate" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["train", str(data_root), "--out", str(tmp_path / "c"), "--steps", "2", "--epochs", "2"])

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import data, io, synthetic
+from selfdeco_lite import data, io, pose_cache, synthetic
 from selfdeco_lite.data import AugmentConfig, SequenceDataset
 from selfdeco_lite.warp import inverse_warp
 
@@ -65,11 +65,11 @@ def reference_error(static_root) -> float:
 
 CASES = {
     "none": dict(),
-    "resize_down": dict(size=(64, 48)),
-    "resize_up_anisotropic": dict(size=(128, 60)),
-    "resize_centre_crop": dict(size=(64, 48), crop=(48, 40)),
-    "resize_random_crop": dict(size=(64, 48), crop=(40, 32), augment=AugmentConfig(flip=False, crop=True, **NO_JITTER)),
-    "resize_crop_flip": dict(size=(80, 60), crop=(64, 40), augment=AugmentConfig(flip=True, crop=True, **NO_JITTER)),
+    "resize_down": dict(size=(48, 64)),
+    "resize_up_anisotropic": dict(size=(60, 128)),
+    "resize_centre_crop": dict(size=(48, 64), crop=(40, 48)),
+    "resize_random_crop": dict(size=(48, 64), crop=(32, 40), augment=AugmentConfig(flip=False, crop=True, **NO_JITTER)),
+    "resize_crop_flip": dict(size=(60, 80), crop=(40, 64), augment=AugmentConfig(flip=True, crop=True, **NO_JITTER)),
 }
 
 
@@ -80,8 +80,8 @@ def test_transformed_batch_still_warps_with_gt(static_root, reference_error, cas
         for i in range(len(ds)):
             item = ds[i]
             h, w = item["rgb"].shape[-2:]
-            want = CASES[case].get("crop") or CASES[case].get("size") or (W0, H0)
-            assert (w, h) == tuple(want)
+            want = CASES[case].get("crop") or CASES[case].get("size") or (H0, W0)  # (H, W)
+            assert (h, w) == tuple(want)
             assert item["sources"].shape == (2, 3, h, w) and item["gt"].shape == item["sparse"].shape == (1, h, w)
             for err, err0 in warp_errors(item):
                 assert err < 0.4 * err0, f"{case}: warp error {err:.4f} vs unwarped {err0:.4f}"
@@ -90,7 +90,7 @@ def test_transformed_batch_still_warps_with_gt(static_root, reference_error, cas
             break
 
 
-def _find_flipped(static_root, size=(64, 48)) -> tuple[dict, dict]:
+def _find_flipped(static_root, size=(48, 64)) -> tuple[dict, dict]:
     """An item that the flip augmentation mirrored (found by comparing with the un-augmented item)."""
     plain = SequenceDataset(static_root, pose="gt", with_gt=True, size=size)
     for seed in range(20):
@@ -126,18 +126,18 @@ def test_horizontal_flip_mirrors_everything_and_keeps_geometry(static_root, refe
 def test_wrong_intrinsics_are_detected(static_root, reference_error):
     """Controls for the warp check: K of the stored size, or K ignoring a crop, fail it clearly."""
     full = SequenceDataset(static_root, pose="gt", with_gt=True)
-    small = SequenceDataset(static_root, pose="gt", with_gt=True, size=(64, 48))
-    crop = SequenceDataset(static_root, pose="gt", with_gt=True, size=(64, 48), crop=(40, 30))
+    small = SequenceDataset(static_root, pose="gt", with_gt=True, size=(48, 64))
+    crop = SequenceDataset(static_root, pose="gt", with_gt=True, size=(48, 64), crop=(30, 40))
     for i in range(len(full)):
         assert all(e > TOL * reference_error for e, _ in warp_errors(small[i], K=full[i]["K"]))
         assert all(e > TOL * reference_error for e, _ in warp_errors(crop[i], K=small[i]["K"]))
 
 
-@pytest.mark.parametrize("size", [(64, 48), (40, 50), (192, 144)])
+@pytest.mark.parametrize("size", [(48, 64), (50, 40), (144, 192)])
 def test_sparse_resize_moves_points_without_mixing(static_root, size):
     seq = io.read_sequence(static_root / "seq_000")
     ds = SequenceDataset(static_root, pose="gt", size=size)
-    sx, sy = size[0] / W0, size[1] / H0
+    sx, sy = size[1] / W0, size[0] / H0
     for i in range(len(ds)):
         orig = seq.frame(ds.items[i][1]).sparse
         s = ds[i]["sparse"][0].numpy()
@@ -160,7 +160,7 @@ def test_gt_resize_samples_the_pixel_centre(make_sequence):
     root = make_sequence(n=3, height=12, width=24, name="ramp")
     for stem in ("000000", "000001", "000002"):
         io.write_depth_png(root / "gt" / f"{stem}.png", np.tile(1.0 + np.arange(24, dtype=np.float32), (12, 1)))
-    item = SequenceDataset([root], pose="gt", with_gt=True, size=(16, 8))[0]
+    item = SequenceDataset([root], pose="gt", with_gt=True, size=(8, 16))[0]
     u_src = (np.arange(16) + 0.5) * 24 / 16 - 0.5  # 0.25, 1.75, ...: no ties
     np.testing.assert_array_equal(item["gt"][0, 0].numpy(), 1.0 + np.round(u_src))
 
@@ -202,7 +202,7 @@ def test_errors_are_clear(static_root, make_sequence, tmp_path):
     with pytest.raises(ValueError, match="pose"):
         SequenceDataset(static_root, pose="orb-slam")
     with pytest.raises(ValueError, match="crop"):
-        SequenceDataset(static_root, pose="gt", size=(64, 48), crop=(80, 40))
+        SequenceDataset(static_root, pose="gt", size=(48, 64), crop=(40, 80))
     short = make_sequence(n=2, name="short")
     with pytest.raises(ValueError, match="too short"):
         SequenceDataset([short], pose="gt")
@@ -219,7 +219,7 @@ def test_errors_are_clear(static_root, make_sequence, tmp_path):
 
 def test_augmentation_is_a_function_of_seed_epoch_index(static_root):
     def items(seed, epoch):
-        ds = SequenceDataset(static_root, pose="gt", size=(64, 48), crop=(48, 40), augment=AugmentConfig(), seed=seed)
+        ds = SequenceDataset(static_root, pose="gt", size=(48, 64), crop=(40, 48), augment=AugmentConfig(), seed=seed)
         ds.set_epoch(epoch)
         return [ds[i] for i in range(len(ds))]
 
@@ -229,7 +229,7 @@ def test_augmentation_is_a_function_of_seed_epoch_index(static_root):
 
     e0 = items(0, 0)
     assert same(e0, items(0, 0))
-    ds = SequenceDataset(static_root, pose="gt", size=(64, 48), crop=(48, 40), augment=AugmentConfig(), seed=0)
+    ds = SequenceDataset(static_root, pose="gt", size=(48, 64), crop=(40, 48), augment=AugmentConfig(), seed=0)
     assert same(e0, [ds[i] for i in reversed(range(len(ds)))][::-1])  # independent of the loading order
     assert not same(e0, items(0, 1)) and not same(e0, items(1, 0))
     ds.set_epoch(1)
@@ -237,8 +237,8 @@ def test_augmentation_is_a_function_of_seed_epoch_index(static_root):
 
 
 def test_colour_jitter_only_changes_the_network_input(static_root):
-    plain = SequenceDataset(static_root, pose="gt", size=(64, 48))
-    aug = SequenceDataset(static_root, pose="gt", size=(64, 48), augment=AugmentConfig(flip=False, crop=False))
+    plain = SequenceDataset(static_root, pose="gt", size=(48, 64))
+    aug = SequenceDataset(static_root, pose="gt", size=(48, 64), augment=AugmentConfig(flip=False, crop=False))
     for i in range(len(plain)):
         a, b = aug[i], plain[i]
         assert torch.equal(a["rgb"], b["rgb"]) and torch.equal(a["sources"], b["sources"])
@@ -249,7 +249,7 @@ def test_colour_jitter_only_changes_the_network_input(static_root):
 
 
 def test_collate_and_no_gt_for_training(static_root):
-    ds = SequenceDataset(static_root, pose="gt", size=(64, 48))
+    ds = SequenceDataset(static_root, pose="gt", size=(48, 64))
     batch = data.collate([ds[1], ds[0]])
     assert "gt" not in batch  # training never reads gt/
     assert batch["rgb"].shape == (2, 3, 48, 64) and batch["sources"].shape == (2, 2, 3, 48, 64)
@@ -274,16 +274,14 @@ def test_flip_pose_is_the_mirror_conjugation():
 
 @pytest.fixture(scope="module")
 def pnp_root(tmp_path_factory) -> Path:
-    pose = pytest.importorskip("selfdeco_lite.pose")
     root = tmp_path_factory.mktemp("pnp")
     synthetic.write_synthetic(root / "seq_000", frames=4, width=96, height=72, moving_object=False)
-    pose.precompute_poses(root, method="sift", progress=False)
+    pose_cache.precompute_poses(root, method="sift", progress=False)
     return root
 
 
 def test_pnp_pose_cache_is_read(pnp_root):
-    pose = pytest.importorskip("selfdeco_lite.pose")
-    cache = pose.read_pose_cache(pnp_root / "seq_000", method="sift", offsets=(-1, 1))
+    cache = pose_cache.read_pose_cache(pnp_root / "seq_000", method="sift", offsets=(-1, 1))
     ds = SequenceDataset(pnp_root, pose="pnp", pnp_method="sift", with_gt=True)
     for i, (_, t) in enumerate(ds.items):
         item = ds[i]
@@ -294,6 +292,5 @@ def test_pnp_pose_cache_is_read(pnp_root):
 
 
 def test_pnp_missing_cache_is_a_clear_error(static_root):
-    pytest.importorskip("selfdeco_lite.pose")
     with pytest.raises(FileNotFoundError, match="pose cache"):
         SequenceDataset(static_root, pose="pnp", pnp_method="orb")

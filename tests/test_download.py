@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from selfdeco_lite import download as dl
+from selfdeco_lite.datasets import download as dl
 from selfdeco_lite import io
 
 PAYLOAD = bytes(range(256)) * 400  # 102400 bytes
@@ -80,56 +80,56 @@ def _url(srv) -> str:
 def test_http_download_resumes_after_a_dropped_connection(server, tmp_path):
     server.drop_first = True
     dest = dl.download(_url(server), tmp_path / "data.bin", size=len(PAYLOAD),
-                       sha256=hashlib.sha256(PAYLOAD).hexdigest(), show_progress=False, backoff=0, timeout=5)
+                       sha256=hashlib.sha256(PAYLOAD).hexdigest(), progress=False, backoff=0, timeout=5)
     assert dest.read_bytes() == PAYLOAD and not (tmp_path / "data.bin.part").exists()
     assert server.requests[0] is None and server.requests[1] == f"bytes={len(PAYLOAD) // 3}-"
 
 
 def test_resume_from_an_earlier_partial_file(server, tmp_path):
     (tmp_path / "data.bin.part").write_bytes(PAYLOAD[:1000])
-    dl.download(_url(server), tmp_path / "data.bin", show_progress=False, backoff=0, timeout=5)
+    dl.download(_url(server), tmp_path / "data.bin", progress=False, backoff=0, timeout=5)
     assert (tmp_path / "data.bin").read_bytes() == PAYLOAD and server.requests == ["bytes=1000-"]
 
 
 def test_server_without_range_support_restarts(server, tmp_path):
     server.ranges = False
     (tmp_path / "data.bin.part").write_bytes(b"garbage!" * 10)
-    dl.download(_url(server), tmp_path / "data.bin", show_progress=False, backoff=0, timeout=5)
+    dl.download(_url(server), tmp_path / "data.bin", progress=False, backoff=0, timeout=5)
     assert (tmp_path / "data.bin").read_bytes() == PAYLOAD
 
 
 def test_complete_part_file_and_416(server, tmp_path):
     (tmp_path / "data.bin.part").write_bytes(PAYLOAD)
-    dl.download(_url(server), tmp_path / "data.bin", show_progress=False, backoff=0, timeout=5)
+    dl.download(_url(server), tmp_path / "data.bin", progress=False, backoff=0, timeout=5)
     assert (tmp_path / "data.bin").read_bytes() == PAYLOAD and len(server.requests) == 1
 
 
 def test_http_errors_and_size_mismatch(server, tmp_path):
     with pytest.raises(urllib.error.HTTPError):
-        dl.download(_url(server).replace("data.bin", "missing"), tmp_path / "m.bin", show_progress=False, backoff=0)
+        dl.download(_url(server).replace("data.bin", "missing"), tmp_path / "m.bin", progress=False, backoff=0)
     with pytest.raises(ValueError, match="announces"):
-        dl.download(_url(server), tmp_path / "x.bin", size=len(PAYLOAD) + 1, show_progress=False, backoff=0)
+        dl.download(_url(server), tmp_path / "x.bin", size=len(PAYLOAD) + 1, progress=False, backoff=0)
     assert not (tmp_path / "x.bin").exists()
 
 
 def test_unreachable_host_keeps_trying_then_fails(tmp_path):
     with pytest.raises(OSError, match="failed after 2 attempts"):
         dl.download("http://127.0.0.1:9/none", tmp_path / "n.bin", retries=1, backoff=0, timeout=2,
-                    show_progress=False)
+                    progress=False)
 
 
 def test_file_url_download_and_verification(tmp_path):
     src = tmp_path / "src.bin"
     src.write_bytes(PAYLOAD)
     dest = dl.download(src.as_uri(), tmp_path / "out" / "copy.bin", size=len(PAYLOAD),
-                       md5=hashlib.md5(PAYLOAD).hexdigest(), show_progress=False)
+                       md5=hashlib.md5(PAYLOAD).hexdigest(), progress=False)
     assert dest.read_bytes() == PAYLOAD
     src.unlink()  # an existing, verified destination is not fetched again
-    assert dl.download(src.as_uri(), dest, size=len(PAYLOAD), show_progress=False) == dest
+    assert dl.download(src.as_uri(), dest, size=len(PAYLOAD), progress=False) == dest
     other = tmp_path / "other.bin"
     other.write_bytes(b"x" * 10)
     with pytest.raises(ValueError, match="sha256"):
-        dl.download(other.as_uri(), tmp_path / "bad.bin", sha256="0" * 64, show_progress=False)
+        dl.download(other.as_uri(), tmp_path / "bad.bin", sha256="0" * 64, progress=False)
     assert not (tmp_path / "bad.bin").exists() and not (tmp_path / "bad.bin.part").exists()
     with pytest.raises(ValueError, match="expected 11"):
         dl.verify_file(other, size=11)
@@ -183,14 +183,14 @@ def test_safe_extract_tar_ok(tmp_path):
     arc = _tar(tmp_path / "ok.tar.gz", [(_info("top", tarfile.DIRTYPE), None), (_info("top/a.txt"), b"hello"),
                                         (_info("top/link", tarfile.SYMTYPE, "a.txt"), None),
                                         (_info("top/hard", tarfile.LNKTYPE, "top/a.txt"), None)])
-    files = dl.safe_extract(arc, tmp_path / "out", show_progress=False)
+    files = dl.safe_extract(arc, tmp_path / "out", progress=False)
     assert (tmp_path / "out" / "top" / "a.txt").read_bytes() == b"hello"
     assert (tmp_path / "out" / "top" / "link").is_symlink()
     assert (tmp_path / "out" / "top" / "hard").read_bytes() == b"hello"
     assert files == [(tmp_path / "out" / "top" / "a.txt").resolve()]
-    dl.extract_once(arc, tmp_path / "out2", show_progress=False)
+    dl.extract_once(arc, tmp_path / "out2", progress=False)
     (tmp_path / "out2" / "top" / "a.txt").unlink()
-    dl.extract_once(arc, tmp_path / "out2", show_progress=False)  # stamped: not extracted again
+    dl.extract_once(arc, tmp_path / "out2", progress=False)  # stamped: not extracted again
     assert not (tmp_path / "out2" / "top" / "a.txt").exists()
 
 
@@ -208,7 +208,7 @@ def test_safe_extract_refuses_malicious_tar(tmp_path, evil, msg):
     arc = _tar(tmp_path / "evil.tar.gz", [(_info("fine.txt"), b"ok"), evil])
     target = tmp_path / "a" / "b" / "out"
     with pytest.raises(ValueError, match=msg):
-        dl.safe_extract(arc, target, show_progress=False)
+        dl.safe_extract(arc, target, progress=False)
     assert not target.exists()  # nothing written at all, not even the harmless member
     assert not (tmp_path / "a" / "evil.txt").exists() and not (tmp_path / "a" / "b" / "evil.txt").exists()
 
@@ -216,7 +216,7 @@ def test_safe_extract_refuses_malicious_tar(tmp_path, evil, msg):
 def test_safe_extract_refuses_paths_through_links(tmp_path):
     arc = _tar(tmp_path / "through.tar", [(_info("d", tarfile.SYMTYPE, "."), None), (_info("d/x.txt"), b"x")])
     with pytest.raises(ValueError, match="goes through the link"):
-        dl.safe_extract(arc, tmp_path / "out", show_progress=False)
+        dl.safe_extract(arc, tmp_path / "out", progress=False)
 
 
 def _zip(path: Path, entries: list[tuple[zipfile.ZipInfo | str, bytes]]) -> Path:
@@ -234,7 +234,7 @@ def _zinfo(name: str, mode: int) -> zipfile.ZipInfo:
 
 def test_safe_extract_zip(tmp_path):
     arc = _zip(tmp_path / "ok.zip", [("depth_selection/val/a.png", b"png"), ("depth_selection/b.txt", b"1 2 3")])
-    files = dl.safe_extract(arc, tmp_path / "out", show_progress=False)
+    files = dl.safe_extract(arc, tmp_path / "out", progress=False)
     assert sorted(p.name for p in files) == ["a.png", "b.txt"]
     assert (tmp_path / "out" / "depth_selection" / "val" / "a.png").read_bytes() == b"png"
 
@@ -249,7 +249,7 @@ def test_safe_extract_zip(tmp_path):
 def test_safe_extract_refuses_malicious_zip(tmp_path, entry, msg):
     arc = _zip(tmp_path / "evil.zip", [("fine.txt", b"ok"), entry])
     with pytest.raises(ValueError, match=msg):
-        dl.safe_extract(arc, tmp_path / "out", show_progress=False)
+        dl.safe_extract(arc, tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists() and not (tmp_path / "evil.txt").exists()
 
 
@@ -257,7 +257,7 @@ def test_corrupt_archives(tmp_path):
     bad = tmp_path / "bad.tar.gz"
     bad.write_bytes(b"\x1f\x8b" + b"\0" * 50)
     with pytest.raises(ValueError, match="not a readable"):
-        dl.safe_extract(bad, tmp_path / "out", show_progress=False)
+        dl.safe_extract(bad, tmp_path / "out", progress=False)
     arc = _zip(tmp_path / "crc.zip", [("a.txt", b"hello world" * 100)])
     raw = bytearray(arc.read_bytes())
     i = raw.find(b"hello world")  # stored uncompressed: flip a data byte so that the CRC check fails
@@ -265,7 +265,7 @@ def test_corrupt_archives(tmp_path):
     raw[i] ^= 0xFF
     arc.write_bytes(bytes(raw))
     with pytest.raises(zipfile.BadZipFile):
-        dl.safe_extract(arc, tmp_path / "out2", show_progress=False)
+        dl.safe_extract(arc, tmp_path / "out2", progress=False)
 
 
 # ----------------------------------------------------------------------------- the data scripts, offline
@@ -373,3 +373,12 @@ def test_prepare_nyuv2_from_a_file_mirror(tmp_path, capsys):
     seq = io.read_sequence(root / "sequences" / "train" / "bedroom_0001")
     assert len(seq) == 2 and int((seq.frame(1).sparse > 0).sum()) == 100
     assert "1 training scenes with 2 frames, 654 val/official frames" in capsys.readouterr().out
+
+
+def test_the_old_keyword_still_works_with_a_warning(tmp_path):
+    src = tmp_path / "src.bin"
+    src.write_bytes(PAYLOAD)
+    with pytest.warns(DeprecationWarning, match=r"show_progress=\.\.\.\) is deprecated; use progress"):
+        assert dl.download(src.as_uri(), tmp_path / "d.bin", show_progress=False) == tmp_path / "d.bin"
+    with pytest.raises(TypeError, match="not both"):
+        dl.download(src.as_uri(), tmp_path / "e.bin", show_progress=False, progress=False)

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from selfdeco_lite import evaluate as ev
-from selfdeco_lite import io, metrics
-from selfdeco_lite import real_data as rd
+from selfdeco_lite import cli, io, metrics, predict
+from selfdeco_lite.datasets import kitti, mat5, nyuv2
 
 from test_real_data import DRIVE, _nyu_frame, _write_official_layout, _write_selection
 
@@ -46,15 +46,13 @@ def test_make_predictor_sources(tmp_path, monkeypatch):
         ev.make_predictor(checkpoint=tmp_path / "none.pt")
     ckpt = tmp_path / "checkpoint.pt"
     ckpt.write_bytes(b"")
-    monkeypatch.setattr(ev, "CHECKPOINT_HOOK", ("selfdeco_lite_no_such_module", "load_predictor"))
-    with pytest.raises(ValueError, match="issue #6"):
-        ev.make_predictor(checkpoint=ckpt)
-    hook = types.ModuleType("fake_train")
-    hook.load_predictor = lambda path, device: (lambda rgb, sparse, K: sparse + 1)
-    monkeypatch.setitem(sys.modules, "fake_train", hook)
-    monkeypatch.setattr(ev, "CHECKPOINT_HOOK", ("fake_train", "load_predictor"))
-    p = ev.make_predictor(checkpoint=ckpt)
-    assert p(None, np.zeros(2), None).tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="not a selfdeco_lite checkpoint|checkpoint"):
+        ev.make_predictor(checkpoint=ckpt)  # an empty file: the loader says what is wrong
+    calls = []
+    monkeypatch.setattr(predict, "load_predictor",
+                        lambda path, device: calls.append((path, device)) or (lambda rgb, sparse, K: sparse + 1))
+    p = ev.make_predictor(checkpoint=ckpt, device="cpu")
+    assert p(None, np.zeros(2), None).tolist() == [1.0, 1.0] and calls == [(ckpt, "cpu")]
 
 
 def test_predict_checks_output():
@@ -84,7 +82,7 @@ def test_kitti_interpolate_background_by_hand():
 def test_evaluate_folder(make_sequence):
     root = make_sequence(n=3, name="a").parent
     make_sequence(n=2, name="b")
-    res = ev.evaluate_folder(root, ev.make_predictor(baseline="nn"), show_progress=False)
+    res = ev.evaluate_folder(root, ev.make_predictor(baseline="nn"), progress=False)
     assert res["protocol"] == "folder" and res["mean"]["n_images"] == 5
     assert [(r["sequence"], r["stem"]) for r in res["per_image"]][:2] == [("a", "000000"), ("a", "000001")]
     assert set(metrics.METRIC_KEYS) <= set(res["mean"]) and res["units"]["rmse"] == "m"
@@ -97,7 +95,7 @@ def test_evaluate_folder(make_sequence):
     want = metrics.depth_metrics(nearest_fill(f.sparse), f.gt)
     assert res["per_image"][0]["rmse"] == pytest.approx(want["rmse"])
     assert res["per_image"][0]["delta1"] == pytest.approx(100 * want["delta1"])
-    lim = ev.evaluate_folder(root, ev.make_predictor(baseline="nn"), limit=2, max_depth=40.0, show_progress=False)
+    lim = ev.evaluate_folder(root, ev.make_predictor(baseline="nn"), limit=2, max_depth=40.0, progress=False)
     assert lim["mean"]["n_images"] == 2 and lim["settings"]["max_depth"] == 40.0
 
 
@@ -105,7 +103,7 @@ def test_evaluate_folder_perfect_prediction(tmp_path):
     gt = np.random.default_rng(0).uniform(1, 9, (3, 10, 12)).astype(np.float32)
     io.write_sequence(tmp_path / "s", np.array([[10.0, 0, 6], [0, 10, 5], [0, 0, 1]]),
                       list(np.zeros((3, 10, 12, 3), np.uint8)), list(gt), gts=list(gt))
-    res = ev.evaluate_folder(tmp_path, ev.make_predictor(baseline="nn"), show_progress=False)
+    res = ev.evaluate_folder(tmp_path, ev.make_predictor(baseline="nn"), progress=False)
     assert res["mean"]["rmse"] == pytest.approx(0.0, abs=1e-7) and res["mean"]["delta1"] == 100.0
 
 
@@ -129,30 +127,30 @@ def nyu(tmp_path):
 def test_evaluate_nyuv2_protocol(nyu):
     mat, split, frames = nyu
     rec = Recorder()
-    res = ev.evaluate_nyuv2(mat, rec, split_path=split, samples=200, seed=1, show_progress=False)
+    res = ev.evaluate_nyuv2(mat, rec, split_path=split, samples=200, seed=1, progress=False)
     assert [r["index"] for r in res["per_image"]] == [0, 2]
     assert res["settings"]["split"] == str(split) and res["units"]["rmse"] == "m"
     for shape, sparse, K in rec.calls:
         assert shape == (228, 304, 3) and sparse.shape == (228, 304)
         assert int((sparse > 0).sum()) == 200  # exactly N samples
-        _, _, K_want = rd.nyuv2_protocol(*_nyu_frame(0), rd.NYU_K)
+        _, _, K_want = nyuv2.nyuv2_protocol(*_nyu_frame(0), nyuv2.NYU_K)
         np.testing.assert_allclose(K, K_want)
     # constant 5 m against the protocol's gt, by hand
-    _, gt, _ = rd.nyuv2_protocol(*frames[2], rd.NYU_K)
+    _, gt, _ = nyuv2.nyuv2_protocol(*frames[2], nyuv2.NYU_K)
     assert res["per_image"][1]["mae"] == pytest.approx(np.abs(5.0 - gt).mean(), rel=1e-6)
     # same seed, same points; a subset in another order draws the same points per image
     rec2 = Recorder()
-    ev.evaluate_nyuv2(mat, rec2, indices=[2], samples=200, seed=1, show_progress=False)
+    ev.evaluate_nyuv2(mat, rec2, indices=[2], samples=200, seed=1, progress=False)
     np.testing.assert_array_equal(rec2.calls[0][1], rec.calls[1][1])
     rec3 = Recorder()
-    ev.evaluate_nyuv2(mat, rec3, indices=[2], samples=200, seed=2, show_progress=False)
+    ev.evaluate_nyuv2(mat, rec3, indices=[2], samples=200, seed=2, progress=False)
     assert not np.array_equal(rec3.calls[0][1] > 0, rec.calls[1][1] > 0)
 
 
 def test_evaluate_nyuv2_cap_clamp_and_native(nyu):
     mat, _, frames = nyu
     far = Recorder(answer=lambda s: np.full(s.shape, 50.0, np.float32))
-    res = ev.evaluate_nyuv2(mat, far, samples=50, size="native", max_depth=6.0, show_progress=False, limit=1)
+    res = ev.evaluate_nyuv2(mat, far, samples=50, size="native", max_depth=6.0, progress=False, limit=1)
     assert far.calls[0][0] == (480, 640, 3)
     gt = frames[0][1]
     inside = gt[gt <= 6.0]
@@ -166,7 +164,7 @@ def test_evaluate_nyuv2_baselines(nyu):
     mat, split, _ = nyu
     for b in ("nn", "ipbasic"):
         res = ev.evaluate_nyuv2(mat, ev.make_predictor(baseline=b, max_depth=10.0), split_path=split,
-                                show_progress=False)
+                                progress=False)
         assert res["mean"]["n_images"] == 2 and 0 < res["mean"]["rmse"] < 1.0
 
 
@@ -177,7 +175,7 @@ def test_evaluate_kitti_devkit_steps(tmp_path):
     keys = [(DRIVE, 5, "image_02"), (DRIVE, 6, "image_02")]
     _write_selection(tmp_path, keys)
     gts = [io.read_depth_png(tmp_path / "depth_selection" / "val_selection_cropped" / "groundtruth_depth" /
-                             rd.kitti_selection_filename(*k, "groundtruth_depth")) for k in keys]
+                             kitti.kitti_selection_filename(*k, "groundtruth_depth")) for k in keys]
 
     def answers(hole: bool):
         it = iter(gts)
@@ -190,16 +188,16 @@ def test_evaluate_kitti_devkit_steps(tmp_path):
             return out
         return fn
 
-    res = ev.evaluate_kitti(tmp_path, answers(hole=False), show_progress=False)
+    res = ev.evaluate_kitti(tmp_path, answers(hole=False), progress=False)
     assert res["units"]["rmse"] == "mm" and res["units"]["irmse"] == "1/km"
     assert [r["name"] for r in res["per_image"]] == [f"{DRIVE}_0000000005_image_02", f"{DRIVE}_0000000006_image_02"]
     # 0.1 m = 25.6/256 m; the submission format (uint16 PNG, 1/256 m) makes it 26/256 m = 101.5625 mm
     for r in res["per_image"]:
         assert r["rmse"] == pytest.approx(101.5625, rel=1e-6) and r["mae"] == pytest.approx(101.5625, rel=1e-6)
-    raw = ev.evaluate_kitti(tmp_path, answers(hole=False), quantize=False, show_progress=False)
+    raw = ev.evaluate_kitti(tmp_path, answers(hole=False), quantize=False, progress=False)
     assert raw["mean"]["rmse"] == pytest.approx(100.0, rel=1e-5) and raw["settings"]["quantize"] is False
     # a missing first column is filled from the first valid pixel of each row (devkit interpolateBackground)
-    holes = ev.evaluate_kitti(tmp_path, answers(hole=True), quantize=False, show_progress=False)
+    holes = ev.evaluate_kitti(tmp_path, answers(hole=True), quantize=False, progress=False)
     for r, gt in zip(holes["per_image"], gts):
         pred = np.where(gt > 0, gt + 0.1, 30.0).astype(np.float32)
         pred[:, 0] = pred[:, 1]
@@ -211,14 +209,14 @@ def test_real_kitti_frame_through_the_protocol(shared_dir, tmp_path):
     src = shared_dir / "data" / "kitti_dc_sample" / "depth_completion"
     sel = tmp_path / "val_selection_cropped"
     crop = (slice(23, None), slice(13, 13 + 1216))
-    io.write_rgb(sel / "image" / rd.kitti_selection_filename(DRIVE, 5, "image_02", "image"),
+    io.write_rgb(sel / "image" / kitti.kitti_selection_filename(DRIVE, 5, "image_02", "image"),
                  io.read_rgb(src / "test_image.png")[crop])
     for kind, name in (("velodyne_raw", "velodyne_raw_image_02.png"), ("groundtruth_depth", "groundtruth_image_02.png")):
-        io.write_depth_png(sel / kind / rd.kitti_selection_filename(DRIVE, 5, "image_02", kind),
+        io.write_depth_png(sel / kind / kitti.kitti_selection_filename(DRIVE, 5, "image_02", kind),
                            io.read_depth_png(src / name)[crop])
     (sel / "intrinsics").mkdir()
-    shutil.copy(src / "intrinsics.txt", sel / "intrinsics" / rd.kitti_selection_filename(DRIVE, 5, "image_02", "intrinsics"))
-    res = {b: ev.evaluate_kitti(tmp_path, ev.make_predictor(baseline=b), show_progress=False) for b in ("nn", "ipbasic")}
+    shutil.copy(src / "intrinsics.txt", sel / "intrinsics" / kitti.kitti_selection_filename(DRIVE, 5, "image_02", "intrinsics"))
+    res = {b: ev.evaluate_kitti(tmp_path, ev.make_predictor(baseline=b), progress=False) for b in ("nn", "ipbasic")}
     print()
     print(ev.format_table(list(res.values())))
     for r in res.values():
@@ -230,9 +228,7 @@ def test_real_kitti_frame_through_the_protocol(shared_dir, tmp_path):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="selfdeco_lite")
-    ev.add_cli(p.add_subparsers(dest="command", required=True))
-    return p
+    return cli.build_parser()
 
 
 def test_cli_folder_json(make_sequence, tmp_path, capsys):
@@ -259,13 +255,11 @@ def test_cli_nyuv2_folder_layout(nyu, capsys):
     assert "not the official" in capsys.readouterr().err
 
 
-def test_cli_checkpoint_without_training(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(ev, "CHECKPOINT_HOOK", ("selfdeco_lite_no_such_module", "load_predictor"))
+def test_cli_checkpoint_that_is_not_one(tmp_path, capsys):
     ckpt = tmp_path / "checkpoint.pt"
     ckpt.write_bytes(b"")
-    args = _parser().parse_args(["evaluate", str(tmp_path), "--checkpoint", str(ckpt)])
-    assert args.func(args) == 2
-    assert "not available yet" in capsys.readouterr().err
+    assert cli.main(["evaluate", str(tmp_path), "--checkpoint", str(ckpt)]) == cli.EXIT_ERROR
+    assert "error:" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _parser().parse_args(["evaluate", str(tmp_path), "--checkpoint", str(ckpt), "--baseline", "nn"])
     with pytest.raises(SystemExit):

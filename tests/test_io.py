@@ -11,6 +11,7 @@ import torch
 
 from conftest import tiny_frames, tiny_K, tiny_poses
 from selfdeco_lite import geometry, io
+from selfdeco_lite.datasets import kitti
 
 # ----------------------------------------------------------------------------- depth PNG
 
@@ -464,17 +465,17 @@ def test_atomic_write_leaves_target_untouched_on_error(tmp_path):
 def test_read_kitti_velodyne(tmp_path):
     pts = np.random.default_rng(0).normal(size=(10, 4)).astype(np.float32)
     pts.tofile(tmp_path / "scan.bin")
-    back = io.read_kitti_velodyne(tmp_path / "scan.bin")
+    back = kitti.read_kitti_velodyne(tmp_path / "scan.bin")
     assert back.dtype == np.float32 and back.shape == (10, 4)
     np.testing.assert_array_equal(back, pts)
 
 
 def test_read_kitti_velodyne_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="velodyne scan not found"):
-        io.read_kitti_velodyne(tmp_path / "missing.bin")
+        kitti.read_kitti_velodyne(tmp_path / "missing.bin")
     np.zeros(10, np.float32).tofile(tmp_path / "bad.bin")
     with pytest.raises(ValueError, match="10 float32 values is not a multiple of 4"):
-        io.read_kitti_velodyne(tmp_path / "bad.bin")
+        kitti.read_kitti_velodyne(tmp_path / "bad.bin")
 
 
 def _fmt(a) -> str:
@@ -501,7 +502,7 @@ def kitti_calib_files(tmp_path):
 
 def test_read_kitti_calib_reproduces_the_kitti_projection(kitti_calib_files):
     cam, velo, ref = kitti_calib_files
-    calib = io.read_kitti_calib(cam, velo)
+    calib = kitti.read_kitti_calib(cam, velo)
     np.testing.assert_allclose(calib.K, ref["P2"][:, :3], rtol=1e-12)
     assert calib.image_size == (375, 1242)
     T = calib.T_cam2_velo
@@ -538,15 +539,15 @@ def test_read_kitti_calib_missing_keys(kitti_calib_files, which, key, replacemen
         lines.append(replacement)
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(ValueError, match=match):
-        io.read_kitti_calib(cam, velo)
+        kitti.read_kitti_calib(cam, velo)
 
 
 def test_read_kitti_calib_missing_files(kitti_calib_files, tmp_path):
     cam, velo, _ = kitti_calib_files
     with pytest.raises(FileNotFoundError, match="KITTI calibration file not found"):
-        io.read_kitti_calib(tmp_path / "nope.txt", velo)
+        kitti.read_kitti_calib(tmp_path / "nope.txt", velo)
     with pytest.raises(FileNotFoundError, match="KITTI calibration file not found"):
-        io.read_kitti_calib(cam, tmp_path / "nope.txt")
+        kitti.read_kitti_calib(cam, tmp_path / "nope.txt")
 
 
 def test_read_kitti_calib_bad_intrinsics(kitti_calib_files):
@@ -556,7 +557,7 @@ def test_read_kitti_calib_bad_intrinsics(kitti_calib_files):
     text = "\n".join(ln for ln in cam.read_text().splitlines() if not ln.startswith("P_rect_02:"))
     cam.write_text(text + f"\nP_rect_02: {_fmt(P)}\n")
     with pytest.raises(ValueError, match=r"P_rect_02: focal lengths must be positive"):
-        io.read_kitti_calib(cam, velo)
+        kitti.read_kitti_calib(cam, velo)
 
 
 def test_tum_poses_agree_with_torch_helpers(tmp_path):

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from selfdeco_lite import geometry, io
+from selfdeco_lite.datasets import kitti as kitti_ds
 
 
 @pytest.fixture(scope="module")
@@ -24,14 +25,14 @@ def kitti(shared_dir: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def calib(kitti: Path) -> io.KittiCalib:
-    return io.read_kitti_calib(kitti / "raw" / "calib_cam_to_cam.txt", kitti / "raw" / "calib_velo_to_cam.txt")
+def calib(kitti: Path) -> kitti_ds.KittiCalib:
+    return kitti_ds.read_kitti_calib(kitti / "raw" / "calib_cam_to_cam.txt", kitti / "raw" / "calib_velo_to_cam.txt")
 
 
 @pytest.fixture(scope="module")
-def projected(kitti: Path, calib: io.KittiCalib) -> tuple[np.ndarray, np.ndarray]:
+def projected(kitti: Path, calib: kitti_ds.KittiCalib) -> tuple[np.ndarray, np.ndarray]:
     """(ours, official) sparse depth maps, (375, 1242) metres."""
-    scan = io.read_kitti_velodyne(kitti / "raw" / "lidar_data.bin")
+    scan = kitti_ds.read_kitti_velodyne(kitti / "raw" / "lidar_data.bin")
     ours = geometry.lidar_to_sparse_depth(scan, calib.T_cam2_velo, calib.K, calib.image_size)
     official = io.read_depth_png(kitti / "depth_completion" / "velodyne_raw_image_02.png")
     return ours, official
@@ -45,7 +46,7 @@ def _p_rect_02(kitti: Path) -> np.ndarray:
 
 
 def test_read_real_velodyne_scan(kitti):
-    scan = io.read_kitti_velodyne(kitti / "raw" / "lidar_data.bin")
+    scan = kitti_ds.read_kitti_velodyne(kitti / "raw" / "lidar_data.bin")
     assert scan.dtype == np.float32 and scan.shape == (121948, 4)  # N from MANIFEST.md
     rng = np.linalg.norm(scan[:, :3], axis=1)
     assert 1.0 < rng.min() and rng.max() < 81.0  # MANIFEST: 1.47-79.99 m

@@ -15,6 +15,8 @@ import pytest
 import selfdeco_lite as sd
 from selfdeco_lite import keypoints as kp
 from selfdeco_lite import pose as P
+from selfdeco_lite import pose_cache as PC
+from selfdeco_lite.cli import build_parser
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 KITTI_TINY = SHARED / "data" / "kitti_tiny"
@@ -408,9 +410,9 @@ def dataset(tmp_path):
 
 
 def test_precompute_and_read_cache(dataset):
-    paths = P.precompute_poses(dataset, progress=False)
+    paths = PC.precompute_poses(dataset, progress=False)
     assert [p.name for p in paths] == ["poses_pnp_xfeat.json"] * 2
-    cache = P.read_pose_cache(dataset / "seq_000")
+    cache = PC.read_pose_cache(dataset / "seq_000")
     assert cache.offsets == (-1, 1) and cache.T_s_t.shape == (5, 2, 4, 4) and cache.valid.shape == (5, 2)
     assert not cache.valid[0, 0] and not cache.valid[4, 1]  # no source before the first / after the last frame
     assert np.isnan(cache.T_s_t[0, 0]).all() and cache.pose(0, -1) is None
@@ -421,12 +423,12 @@ def test_precompute_and_read_cache(dataset):
     np.testing.assert_allclose(cache.pose(2, 1), direct.T_s_t, rtol=0, atol=1e-12)
     gt = np.linalg.inv(seq.poses[3]) @ seq.poses[2]
     assert P.rotation_error_deg(cache.pose(2, 1), gt) < 1.0
-    data = json.loads(P.pose_cache_path(dataset / "seq_000").read_text())
+    data = json.loads(PC.pose_cache_path(dataset / "seq_000").read_text())
     assert data["method"] == "xfeat" and data["complete"] and data["options"]["ransac_threshold"] == 1.0
     assert len(data["pairs"]) == 8
     assert {"T_s_t", "ok", "n_matches", "n_points_3d", "n_inliers", "reason"} <= set(data["pairs"][0])
     with pytest.raises(ValueError, match="offsets"):
-        P.read_pose_cache(dataset / "seq_000", offsets=(-2, 2))
+        PC.read_pose_cache(dataset / "seq_000", offsets=(-2, 2))
 
 
 def test_precompute_resumes_after_interruption(dataset, monkeypatch):
@@ -440,50 +442,48 @@ def test_precompute_resumes_after_interruption(dataset, monkeypatch):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(P, "estimate_pose_from_features", flaky)
+    monkeypatch.setattr(PC, "estimate_pose_from_features", flaky)
     with pytest.raises(KeyboardInterrupt):
-        P.precompute_poses(seq_dir, progress=False, save_every=2)
-    partial = json.loads(P.pose_cache_path(seq_dir).read_text())
+        PC.precompute_poses(seq_dir, progress=False, save_every=2)
+    partial = json.loads(PC.pose_cache_path(seq_dir).read_text())
     assert not partial["complete"] and len(partial["pairs"]) == 4  # checkpoints after pairs 2 and 4
     with pytest.raises(ValueError, match="incomplete"):
-        P.read_pose_cache(seq_dir)
+        PC.read_pose_cache(seq_dir)
     calls.clear()
-    monkeypatch.setattr(P, "estimate_pose_from_features", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
-    P.precompute_poses(seq_dir, progress=False)
+    monkeypatch.setattr(PC, "estimate_pose_from_features", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+    PC.precompute_poses(seq_dir, progress=False)
     assert len(calls) == 4  # only the missing pairs
-    resumed = P.read_pose_cache(seq_dir)
-    P.precompute_poses(seq_dir, progress=False, overwrite=True)
-    fresh = P.read_pose_cache(seq_dir)
+    resumed = PC.read_pose_cache(seq_dir)
+    PC.precompute_poses(seq_dir, progress=False, overwrite=True)
+    fresh = PC.read_pose_cache(seq_dir)
     np.testing.assert_array_equal(resumed.valid, fresh.valid)
     np.testing.assert_allclose(resumed.T_s_t, fresh.T_s_t, atol=1e-12)
-    P.precompute_poses(seq_dir, progress=False, offsets=(-2, 2))  # new offsets are added to the cache
-    both = P.read_pose_cache(seq_dir)
-    assert both.offsets == (-2, -1, 1, 2) and len(json.loads(P.pose_cache_path(seq_dir).read_text())["pairs"]) == 8 + 6
+    PC.precompute_poses(seq_dir, progress=False, offsets=(-2, 2))  # new offsets are added to the cache
+    both = PC.read_pose_cache(seq_dir)
+    assert both.offsets == (-2, -1, 1, 2) and len(json.loads(PC.pose_cache_path(seq_dir).read_text())["pairs"]) == 8 + 6
     np.testing.assert_array_equal(both.valid[:, 1:3], fresh.valid)
 
 
 def test_cache_missing_stale_and_option_mismatch(dataset):
     seq_dir = dataset / "seq_001"
     with pytest.raises(FileNotFoundError, match="selfdeco_lite poses"):
-        P.read_pose_cache(seq_dir)
-    P.precompute_poses(seq_dir, progress=False)
+        PC.read_pose_cache(seq_dir)
+    PC.precompute_poses(seq_dir, progress=False)
     with pytest.raises(ValueError, match="options"):
-        P.precompute_poses(seq_dir, progress=False, radius=3.0)
+        PC.precompute_poses(seq_dir, progress=False, radius=3.0)
     seq = sd.io.read_sequence(seq_dir)
     f = seq.frame(2)
     sd.io.write_depth_png(seq_dir / "sparse" / "000002.png", f.sparse * (f.sparse > 3.0))  # the data changed
     with pytest.raises(ValueError, match="stale"):
-        P.read_pose_cache(seq_dir)
+        PC.read_pose_cache(seq_dir)
     with pytest.raises(ValueError, match="overwrite"):
-        P.precompute_poses(seq_dir, progress=False)
-    P.precompute_poses(seq_dir, progress=False, overwrite=True)
-    assert P.read_pose_cache(seq_dir).valid.sum() >= 6
+        PC.precompute_poses(seq_dir, progress=False)
+    PC.precompute_poses(seq_dir, progress=False, overwrite=True)
+    assert PC.read_pose_cache(seq_dir).valid.sum() >= 6
 
 
 def test_cli_poses(dataset, capsys):
-    parser = argparse.ArgumentParser(prog="selfdeco_lite")
-    P.add_cli(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["poses", str(dataset), "--offsets", "-1", "1", "--quiet"])
+    args = build_parser().parse_args(["poses", str(dataset), "--offsets", "-1", "1", "--quiet"])
     assert args.method == "xfeat" and args.offsets == [-1, 1]
     assert args.func(args) == 0
     out = capsys.readouterr().out
@@ -533,3 +533,23 @@ def test_xfeat_pnp_recovers_kitti_tiny_poses():
     # OXTS timing jitter alone moves the ground truth by ~5 cm per frame (0.89 / 0.99 m alternately)
     assert max(rot) < 0.25 and np.median(rot) < 0.1, rot
     assert max(tr) < 0.15 and np.median(tr) < 0.08, tr
+
+
+def test_networks_load_once_per_process_until_the_cache_is_cleared():
+    a = kp.load_xfeat()
+    assert kp.load_xfeat() is a  # the weights are read once
+    assert kp.clear_network_cache() >= 1
+    assert kp.load_xfeat() is not a
+
+
+def test_the_ransac_seed_is_an_option_and_deterministic(dataset):
+    seq = sd.io.read_sequence(dataset / "seq_000")
+    f0, f1 = seq.frame(0), seq.frame(1)
+    a = P.estimate_pose(f0.rgb, f1.rgb, f0.sparse, seq.K, method="sift", seed=3)
+    import cv2
+
+    cv2.setRNGSeed(12345)  # whatever ran before does not matter
+    b = P.estimate_pose(f0.rgb, f1.rgb, f0.sparse, seq.K, method="sift", seed=3)
+    assert a.ok and b.ok and np.array_equal(a.T_s_t, b.T_s_t)
+    with pytest.raises(ValueError, match="seed"):
+        P.PoseOptions(seed=-1)

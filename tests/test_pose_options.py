@@ -13,6 +13,7 @@ import pytest
 import selfdeco_lite as sd
 from selfdeco_lite import keypoints as kp
 from selfdeco_lite import pose as P
+from selfdeco_lite import pose_cache as PC
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "pose_bench.py"
 
@@ -125,9 +126,9 @@ def test_precompute_detects_each_frame_once(tiny_dataset, monkeypatch, tmp_path)
 
     monkeypatch.setattr(kp, "detect_and_describe", counting)
     seq_dir = sd.io.find_sequences(tiny_dataset)[0]
-    P.precompute_poses(seq_dir, offsets=(-3, -1, 1, 3), overwrite=True, progress=False)
+    PC.precompute_poses(seq_dir, offsets=(-3, -1, 1, 3), overwrite=True, progress=False)
     assert len(calls) == 6  # 6 frames, 16 pairs, one detection per frame
-    cache = P.read_pose_cache(seq_dir)
+    cache = PC.read_pose_cache(seq_dir)
     assert cache.valid.sum() >= 14
 
 

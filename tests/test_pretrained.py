@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import evaluate, pretrained, synthetic, train
+from selfdeco_lite import evaluate, predict, pretrained, synthetic, train
 
 
 @pytest.fixture(scope="module")
@@ -53,11 +53,11 @@ def test_a_modified_weights_file_fails_the_checksum(tmp_path, monkeypatch):
 
 
 def test_export_halves_the_weights_and_loads_like_a_trainer_checkpoint(tmp_path, data_root):
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
                             pose="gt", batch_size=2, steps=1, progress=False)
     train.Trainer(cfg).fit()
     out = pretrained.export(tmp_path / "run" / "checkpoint.pt", tmp_path / "w.pt")
-    full, half = train.load_model(tmp_path / "run" / "checkpoint.pt"), train.load_model(out)
+    full, half = predict.load_model(tmp_path / "run" / "checkpoint.pt"), predict.load_model(out)
     rgb, sparse = torch.rand(1, 3, 48, 64), torch.zeros(1, 1, 48, 64)
     sparse[..., ::6, ::5] = 2.0
     with torch.no_grad():
@@ -69,7 +69,7 @@ def test_export_halves_the_weights_and_loads_like_a_trainer_checkpoint(tmp_path,
 def test_evaluate_far_scores_the_far_pixels_and_needs_gt(tmp_path, data_root):
     nn = evaluate.make_predictor(baseline="nn")
     res = evaluate.evaluate_far({"nn": nn}, data_root, far_radius=2.0)["nn"]
-    whole = evaluate.evaluate_folder(data_root, nn, show_progress=False)["mean"]
+    whole = evaluate.evaluate_folder(data_root, nn, progress=False)["mean"]
     assert res["images"] == whole["n_images"] and res["rmse"] == pytest.approx(whole["rmse"])
     assert res["rmse_far"] > res["rmse"], "far from the points the fill is worse than on average"
     with pytest.raises(ValueError, match="gt/"):

@@ -169,9 +169,12 @@ def test_verify_detects_wrong_files(tmp_path):
 
 
 class _FakeResponse(io.BytesIO):
-    def __init__(self, data: bytes, status: int):
+    def __init__(self, data: bytes, status: int, start: int = 0, total: int | None = None):
         super().__init__(data)
         self.status = status
+        self.headers = {"Content-Length": str(len(data))}
+        if status == 206:
+            self.headers["Content-Range"] = f"bytes {start}-{start + len(data) - 1}/{total}"
 
     def __enter__(self):
         return self
@@ -190,13 +193,13 @@ def test_download_resumes_and_verifies(tmp_path):
         requests.append(req.headers.get("Range"))
         rng = req.headers.get("Range")
         start = int(rng.split("=")[1].rstrip("-")) if rng else 0
-        return _FakeResponse(payload[start:], 206 if rng else 200)
+        return _FakeResponse(payload[start:], 206 if rng else 200, start, len(payload))
 
     out = tmp_path / "r2d2_WASF_N16.pt"
     mod.part_path(out).write_bytes(payload[:700_000])  # an interrupted earlier download
     assert mod.download(out, progress=False, opener=opener) == out
     assert requests == ["bytes=700000-"] and mod.verify(out)[0] and not mod.part_path(out).exists()
     corrupt = tmp_path / "c.pt"
-    with pytest.raises(RuntimeError, match="verification"):
+    with pytest.raises(ValueError, match="sha256"):
         mod.download(corrupt, progress=False, opener=lambda req, timeout: _FakeResponse(payload[::-1], 200))
     assert not corrupt.exists() and not mod.part_path(corrupt).exists()

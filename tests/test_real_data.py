@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from selfdeco_lite import io
-from selfdeco_lite import real_data as rd
+from selfdeco_lite.datasets import kitti, mat5, nyuv2
 from selfdeco_lite.geometry import crop_intrinsics, resize_intrinsics
 
 H, W = 480, 640
@@ -46,7 +46,7 @@ def test_read_nyuv2_labeled_undoes_matlab_axes(nyu_mat):
     path, frames = nyu_mat
     with h5py.File(path) as f:
         assert f["images"].shape == (3, 3, W, H) and f["depths"].shape == (3, W, H)
-    out = list(rd.read_nyuv2_labeled(path))
+    out = list(nyuv2.read_nyuv2_labeled(path))
     assert [o["index"] for o in out] == [0, 1, 2]
     for o, (rgb, depth) in zip(out, frames):
         assert o["rgb"].shape == (H, W, 3) and o["rgb"].dtype == np.uint8
@@ -61,43 +61,43 @@ def test_read_nyuv2_labeled_undoes_matlab_axes(nyu_mat):
 
 def test_read_nyuv2_labeled_indices_and_errors(nyu_mat, tmp_path):
     path, frames = nyu_mat
-    out = list(rd.read_nyuv2_labeled(path, indices=[2, 0]))
+    out = list(nyuv2.read_nyuv2_labeled(path, indices=[2, 0]))
     assert [o["index"] for o in out] == [2, 0]
     np.testing.assert_array_equal(out[0]["depth"], frames[2][1])
-    assert rd.nyuv2_labeled_count(path) == 3
+    assert nyuv2.nyuv2_labeled_count(path) == 3
     with pytest.raises(IndexError, match="0-based"):
-        list(rd.read_nyuv2_labeled(path, indices=[3]))
+        list(nyuv2.read_nyuv2_labeled(path, indices=[3]))
     with pytest.raises(FileNotFoundError):
-        list(rd.read_nyuv2_labeled(tmp_path / "missing.mat"))
+        list(nyuv2.read_nyuv2_labeled(tmp_path / "missing.mat"))
     v5 = tmp_path / "v5.mat"
     v5.write_bytes(_mat5({"x": (np.ones((1, 1)), 9)}))
     with pytest.raises(ValueError, match="v5"):
-        list(rd.read_nyuv2_labeled(v5))
+        list(nyuv2.read_nyuv2_labeled(v5))
     wrong = tmp_path / "wrong.mat"
     with h5py.File(wrong, "w") as f:
         f["images"] = np.zeros((2, H, W, 3), np.uint8)
         f["depths"] = np.zeros((2, W, H), np.float32)
     with pytest.raises(ValueError, match="MATLAB writes"):
-        list(rd.read_nyuv2_labeled(wrong))
+        list(nyuv2.read_nyuv2_labeled(wrong))
 
 
 def test_float64_depths_are_read_as_float32(tmp_path):
     p = tmp_path / "d64.mat"
     frames = _write_official_layout(p, n=1, depth_dtype=np.float64)
-    (o,) = rd.read_nyuv2_labeled(p)
+    (o,) = nyuv2.read_nyuv2_labeled(p)
     assert o["depth"].dtype == np.float32
     np.testing.assert_allclose(o["depth"], frames[0][1], rtol=1e-6)
 
 
 def test_write_nyuv2_labeled_matches_the_official_layout(tmp_path):
     frames = [_nyu_frame(i) for i in range(2)]
-    p = rd.write_nyuv2_labeled(tmp_path / "tiny.mat", [f[0] for f in frames], [f[1] for f in frames])
+    p = nyuv2.write_nyuv2_labeled(tmp_path / "tiny.mat", [f[0] for f in frames], [f[1] for f in frames])
     head = p.read_bytes()[:128]
     assert head.startswith(b"MATLAB 7.3 MAT-file") and head[126:128] == b"IM"
     with h5py.File(p) as f:
         np.testing.assert_array_equal(f["images"][1], frames[1][0].transpose(2, 1, 0))
         np.testing.assert_array_equal(f["depths"][0], frames[0][1].T)
-    out = list(rd.read_nyuv2_labeled(p))
+    out = list(nyuv2.read_nyuv2_labeled(p))
     np.testing.assert_array_equal(out[1]["rgb"], frames[1][0])
 
 
@@ -149,7 +149,7 @@ def test_read_mat5_numeric_arrays(tmp_path, compress, endian):
     p = tmp_path / "v.mat"
     p.write_bytes(_mat5({"M": (m, "double"), "note": ("hi there", "char"), "testNdxs": (test_idx, "uint16"),
                          "s": (np.array([[-2]]), "int32")}, compress=compress, e=endian))
-    got = rd.read_mat5(p)
+    got = mat5.read_mat5(p)
     assert sorted(got) == ["M", "s", "testNdxs"]  # the char array is skipped
     np.testing.assert_array_equal(got["M"], m)
     assert got["testNdxs"].dtype == np.float64 and got["testNdxs"].shape == (4, 1)
@@ -161,16 +161,16 @@ def test_read_mat5_rejects_other_files(tmp_path):
     p = tmp_path / "x.mat"
     p.write_bytes(b"not a mat file".ljust(200, b"\0"))
     with pytest.raises(ValueError, match="not a MATLAB v5"):
-        rd.read_mat5(p)
+        mat5.read_mat5(p)
     h = tmp_path / "h.mat"
     with h5py.File(h, "w") as f:
         f["a"] = np.zeros(3)
     with pytest.raises(ValueError, match="h5py"):
-        rd.read_mat5(h)
+        mat5.read_mat5(h)
     t = tmp_path / "t.mat"
     t.write_bytes(_mat5({"M": (np.arange(20.0), "double")})[:-16])
     with pytest.raises(ValueError, match="truncated"):
-        rd.read_mat5(t)
+        mat5.read_mat5(t)
 
 
 def test_read_nyuv2_split_mat_and_text(tmp_path):
@@ -178,19 +178,19 @@ def test_read_nyuv2_split_mat_and_text(tmp_path):
     train_1b = np.array([[3], [4]], dtype=float)
     p = tmp_path / "splits.mat"
     p.write_bytes(_mat5({"trainNdxs": (train_1b, "uint8"), "testNdxs": (test_1b, "uint8")}, compress=True))
-    s = rd.read_nyuv2_split(p)
+    s = nyuv2.read_nyuv2_split(p)
     np.testing.assert_array_equal(s["test"], [1, 4, 0])  # 1-based -> 0-based
     np.testing.assert_array_equal(s["train"], [2, 3])
     t = tmp_path / "test.txt"
     t.write_text("# NYUv2 test indices, 1-based\n2 5\n1\n")
-    np.testing.assert_array_equal(rd.read_nyuv2_split(t)["test"], [1, 4, 0])
+    np.testing.assert_array_equal(nyuv2.read_nyuv2_split(t)["test"], [1, 4, 0])
     for bad in ("0 1", "1.5", "2 2", "a b"):
         t.write_text(bad)
         with pytest.raises(ValueError):
-            rd.read_nyuv2_split(t)
+            nyuv2.read_nyuv2_split(t)
     p.write_bytes(_mat5({"trainNdxs": (train_1b, "uint8")}))
     with pytest.raises(ValueError, match="testNdxs"):
-        rd.read_nyuv2_split(p)
+        nyuv2.read_nyuv2_split(p)
 
 
 # ----------------------------------------------------------------------------- NYUv2 protocol
@@ -200,30 +200,30 @@ def test_nyuv2_protocol_crop_geometry():
     rgb, _ = _nyu_frame(0)
     r, c = np.mgrid[:H, :W]
     depth = (1000.0 * r + c).astype(np.float32) / 1000.0  # encodes the source pixel
-    rgb2, d2, K2 = rd.nyuv2_protocol(rgb, depth, rd.NYU_K, size="crop")
+    rgb2, d2, K2 = nyuv2.nyuv2_protocol(rgb, depth, nyuv2.NYU_K, size="crop")
     assert rgb2.shape == (228, 304, 3) and d2.shape == (228, 304)
     # nearest resize picks source pixel 2x; the crop starts 6 rows / 8 columns in
     y, x = np.mgrid[:228, :304]
     np.testing.assert_allclose(d2, depth[2 * (y + 6), 2 * (x + 8)])
-    fx, fy, cx, cy = rd.NYU_K[0, 0], rd.NYU_K[1, 1], rd.NYU_K[0, 2], rd.NYU_K[1, 2]
+    fx, fy, cx, cy = nyuv2.NYU_K[0, 0], nyuv2.NYU_K[1, 1], nyuv2.NYU_K[0, 2], nyuv2.NYU_K[1, 2]
     np.testing.assert_allclose(K2, [[fx / 2, 0, (cx + 0.5) / 2 - 0.5 - 8], [0, fy / 2, (cy + 0.5) / 2 - 0.5 - 6], [0, 0, 1]])
-    np.testing.assert_allclose(K2, crop_intrinsics(resize_intrinsics(rd.NYU_K, (H, W), (240, 320)), 6, 8))
+    np.testing.assert_allclose(K2, crop_intrinsics(resize_intrinsics(nyuv2.NYU_K, (H, W), (240, 320)), 6, 8))
     # colour is a 2x2 box average
     np.testing.assert_allclose(rgb2[0, 0], rgb[12:14, 16:18].reshape(4, 3).mean(0), atol=1)
-    rgb3, d3, K3 = rd.nyuv2_protocol(rgb, depth, size="native")
+    rgb3, d3, K3 = nyuv2.nyuv2_protocol(rgb, depth, size="native")
     np.testing.assert_array_equal(d3, depth)
-    np.testing.assert_array_equal(K3, rd.NYU_K)
+    np.testing.assert_array_equal(K3, nyuv2.NYU_K)
     with pytest.raises(ValueError, match="size"):
-        rd.nyuv2_protocol(rgb, depth, size="eigen")
+        nyuv2.nyuv2_protocol(rgb, depth, size="eigen")
 
 
 def test_sampler_exact_count_and_seeding():
     _, depth = _nyu_frame(0)
     from selfdeco_lite.geometry import sample_sparse
 
-    a = sample_sparse(depth, 500, rd.nyuv2_sample_seed(0, 7))
-    b = sample_sparse(depth, 500, rd.nyuv2_sample_seed(0, 7))
-    c = sample_sparse(depth, 500, rd.nyuv2_sample_seed(0, 8))
+    a = sample_sparse(depth, 500, nyuv2.nyuv2_sample_seed(0, 7))
+    b = sample_sparse(depth, 500, nyuv2.nyuv2_sample_seed(0, 7))
+    c = sample_sparse(depth, 500, nyuv2.nyuv2_sample_seed(0, 8))
     assert int((a > 0).sum()) == 500
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a > 0, c > 0)
@@ -249,12 +249,12 @@ def test_convert_nyuv2_h5(tmp_path):
     out = tmp_path / "seq"
     import inspect
 
-    assert inspect.signature(rd.convert_nyuv2_h5).parameters["size"].default == "crop"  # the evaluation geometry
-    paths = rd.convert_nyuv2_h5(src, out, samples=200, seed=3, size="native", show_progress=False)
+    assert inspect.signature(nyuv2.convert_nyuv2_h5).parameters["size"].default == "crop"  # the evaluation geometry
+    paths = nyuv2.convert_nyuv2_h5(src, out, samples=200, seed=3, size="native", progress=False)
     assert [p.name for p in paths] == ["kitchen_0001a", "office_0002"]
     seq = io.read_sequence(paths[0])
     assert len(seq) == 3 and seq.image_size == (H, W) and seq.poses is None
-    np.testing.assert_allclose(seq.K, rd.NYU_K)
+    np.testing.assert_allclose(seq.K, nyuv2.NYU_K)
     order = [2, 0, 1]  # files 1.h5, 2.h5, 10.h5 hold frames 2, 0, 1
     for j, f in enumerate(seq):
         rgb, depth = frames["kitchen_0001a"][order[j]]
@@ -264,11 +264,11 @@ def test_convert_nyuv2_h5(tmp_path):
     meta = json.loads((paths[0] / "source.json").read_text())
     assert meta["files"] == ["1.h5", "2.h5", "10.h5"] and meta["settings"]["samples"] == 200
     stamp = (paths[0] / "rgb" / "000000.png").stat().st_mtime_ns
-    assert rd.convert_nyuv2_h5(src, out, samples=200, seed=3, size="native", show_progress=False) == paths  # resumable
+    assert nyuv2.convert_nyuv2_h5(src, out, samples=200, seed=3, size="native", progress=False) == paths  # resumable
     assert (paths[0] / "rgb" / "000000.png").stat().st_mtime_ns == stamp
-    assert rd.read_nyuv2_h5(src / "train" / "office_0002" / "2.h5")["rgb"].shape == (H, W, 3)
+    assert nyuv2.read_nyuv2_h5(src / "train" / "office_0002" / "2.h5")["rgb"].shape == (H, W, 3)
     with pytest.raises(FileNotFoundError, match="val"):
-        rd.convert_nyuv2_h5(src, out, split="val")
+        nyuv2.convert_nyuv2_h5(src, out, split="val")
 
 
 # ----------------------------------------------------------------------------- KITTI val_selection_cropped
@@ -285,10 +285,10 @@ def _write_selection(root: Path, keys, h: int = 12, w: int = 20, seed: int = 0) 
         gt = np.where(rng.random((h, w)) < 0.3, rng.uniform(2, 80, (h, w)), 0).astype(np.float32)
         sparse = np.where(rng.random((h, w)) < 0.05, gt, 0).astype(np.float32)
         K = np.array([[30.0, 0, w / 2 - 0.3], [0, 30.0, h / 2 + 0.2], [0, 0, 1]])
-        io.write_rgb(sel / "image" / rd.kitti_selection_filename(drive, frame, cam, "image"), rgb)
-        io.write_depth_png(sel / "velodyne_raw" / rd.kitti_selection_filename(drive, frame, cam, "velodyne_raw"), sparse)
-        io.write_depth_png(sel / "groundtruth_depth" / rd.kitti_selection_filename(drive, frame, cam, "groundtruth_depth"), gt)
-        kp = sel / "intrinsics" / rd.kitti_selection_filename(drive, frame, cam, "intrinsics")
+        io.write_rgb(sel / "image" / kitti.kitti_selection_filename(drive, frame, cam, "image"), rgb)
+        io.write_depth_png(sel / "velodyne_raw" / kitti.kitti_selection_filename(drive, frame, cam, "velodyne_raw"), sparse)
+        io.write_depth_png(sel / "groundtruth_depth" / kitti.kitti_selection_filename(drive, frame, cam, "groundtruth_depth"), gt)
+        kp = sel / "intrinsics" / kitti.kitti_selection_filename(drive, frame, cam, "intrinsics")
         kp.parent.mkdir(parents=True, exist_ok=True)
         kp.write_text(" ".join(f"{v:.6f}" for v in K.ravel()) + "\n")  # one line of 9 numbers, as released
         truth[(drive, frame, cam)] = {"rgb": rgb, "gt": gt, "sparse": sparse, "K": K}
@@ -296,39 +296,39 @@ def _write_selection(root: Path, keys, h: int = 12, w: int = 20, seed: int = 0) 
 
 
 def test_official_selection_names():
-    assert rd.kitti_selection_filename(DRIVE, 5, "image_02", "image") == \
+    assert kitti.kitti_selection_filename(DRIVE, 5, "image_02", "image") == \
         "2011_09_26_drive_0002_sync_image_0000000005_image_02.png"
-    assert rd.kitti_selection_filename(DRIVE, 5, "image_02", "velodyne_raw") == \
+    assert kitti.kitti_selection_filename(DRIVE, 5, "image_02", "velodyne_raw") == \
         "2011_09_26_drive_0002_sync_velodyne_raw_0000000005_image_02.png"
-    assert rd.kitti_selection_filename(DRIVE, 5, "image_02", "groundtruth_depth") == \
+    assert kitti.kitti_selection_filename(DRIVE, 5, "image_02", "groundtruth_depth") == \
         "2011_09_26_drive_0002_sync_groundtruth_depth_0000000005_image_02.png"
-    assert rd.kitti_selection_filename(DRIVE, 5, "image_02", "intrinsics") == \
+    assert kitti.kitti_selection_filename(DRIVE, 5, "image_02", "intrinsics") == \
         "2011_09_26_drive_0002_sync_image_0000000005_image_02.txt"
 
 
 def test_list_and_read_kitti_val_selection(tmp_path):
     keys = [(DRIVE, 5, "image_03"), (DRIVE, 5, "image_02"), ("2011_10_03_drive_0047_sync", 761, "image_02")]
     truth = _write_selection(tmp_path, keys)
-    frames = rd.list_kitti_val_selection(tmp_path)  # found below depth_selection/
+    frames = kitti.list_kitti_val_selection(tmp_path)  # found below depth_selection/
     assert [f.name for f in frames] == ["2011_09_26_drive_0002_sync_0000000005_image_02",
                                         "2011_09_26_drive_0002_sync_0000000005_image_03",
                                         "2011_10_03_drive_0047_sync_0000000761_image_02"]
     for f in frames:
-        got, want = rd.read_kitti_selection_frame(f), truth[(f.drive, f.frame, f.camera)]
+        got, want = kitti.read_kitti_selection_frame(f), truth[(f.drive, f.frame, f.camera)]
         np.testing.assert_array_equal(got["rgb"], want["rgb"])
         np.testing.assert_allclose(got["gt"], want["gt"], atol=1 / 512)
         np.testing.assert_allclose(got["sparse"], want["sparse"], atol=1 / 512)
         np.testing.assert_allclose(got["K"], want["K"], atol=1e-6)
-    sel = rd.find_kitti_val_selection(tmp_path)
-    assert rd.list_kitti_val_selection(sel) == frames
-    (sel / "intrinsics" / rd.kitti_selection_filename(DRIVE, 5, "image_03", "intrinsics")).unlink()
+    sel = kitti.find_kitti_val_selection(tmp_path)
+    assert kitti.list_kitti_val_selection(sel) == frames
+    (sel / "intrinsics" / kitti.kitti_selection_filename(DRIVE, 5, "image_03", "intrinsics")).unlink()
     with pytest.raises(ValueError, match="image_03 has no \\['intrinsics'\\]"):
-        rd.list_kitti_val_selection(tmp_path)
+        kitti.list_kitti_val_selection(tmp_path)
     (sel / "image" / "0000000005.png").write_bytes(b"")
     with pytest.raises(ValueError, match="official"):
-        rd.list_kitti_val_selection(tmp_path)
+        kitti.list_kitti_val_selection(tmp_path)
     with pytest.raises(FileNotFoundError, match="val_selection_cropped"):
-        rd.find_kitti_val_selection(tmp_path / "depth_selection" / "image")
+        kitti.find_kitti_val_selection(tmp_path / "depth_selection" / "image")
 
 
 # ----------------------------------------------------------------------------- KITTI raw drives -> sequences
@@ -360,8 +360,8 @@ def _write_kitti_drive(tmp_path: Path, ids_depth, ids_rgb, h: int = 12, w: int =
 
 def test_convert_kitti_drive_splits_on_gaps(tmp_path):
     raw, dep, truth = _write_kitti_drive(tmp_path, ids_depth=[5, 6, 7, 9, 10], ids_rgb=range(16))
-    assert rd.list_kitti_dc_drives(dep) == {DRIVE: "train"}
-    paths = rd.convert_kitti_drive(raw, dep, DRIVE, tmp_path / "seq", show_progress=False)
+    assert kitti.list_kitti_dc_drives(dep) == {DRIVE: "train"}
+    paths = kitti.convert_kitti_drive(raw, dep, DRIVE, tmp_path / "seq", progress=False)
     assert [p.name for p in paths] == [f"{DRIVE}_image_02", f"{DRIVE}_image_02_part1"]
     seq = io.read_sequence(paths[0])
     np.testing.assert_allclose(seq.K, [[20, 0, 7.5], [0, 21, 5.5], [0, 0, 1]])
@@ -376,8 +376,8 @@ def test_convert_kitti_drive_splits_on_gaps(tmp_path):
 def test_convert_kitti_drive_errors(tmp_path):
     raw, dep, _ = _write_kitti_drive(tmp_path, ids_depth=[5, 6], ids_rgb=[5])
     with pytest.raises(FileNotFoundError, match="0000000006.png"):
-        rd.convert_kitti_drive(raw, dep, DRIVE, tmp_path / "seq")
+        kitti.convert_kitti_drive(raw, dep, DRIVE, tmp_path / "seq")
     with pytest.raises(FileNotFoundError, match="neither train"):
-        rd.convert_kitti_drive(raw, dep, "2011_09_26_drive_0099_sync", tmp_path / "seq")
+        kitti.convert_kitti_drive(raw, dep, "2011_09_26_drive_0099_sync", tmp_path / "seq")
     with pytest.raises(FileNotFoundError, match="proj_depth"):
-        rd.list_kitti_dc_drives(tmp_path / "nothing")
+        kitti.list_kitti_dc_drives(tmp_path / "nothing")

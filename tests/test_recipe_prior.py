@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import cli, synthetic, train
+from selfdeco_lite import cli, predict, synthetic, train
 from selfdeco_lite.baselines import linear_fill, make_baseline, nearest_fill, prior_maps
 from selfdeco_lite.data import AugmentConfig, SequenceDataset
 from selfdeco_lite.geometry import crop_intrinsics, resize_intrinsics
@@ -162,7 +162,7 @@ def test_prior_argument_errors():
     rgb, sparse = _inputs(b=1)
     with pytest.raises(ValueError, match="no prior"):
         SelfDeco("2es-1d", "resnet18", width=0.25)(rgb, sparse, torch.cat([sparse, sparse], 1))
-    with pytest.raises(ValueError, match="prior: expected"):
+    with pytest.raises(ValueError, match=r"prior.*expected"):
         SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")(rgb, sparse, sparse)
     with pytest.raises(ValueError, match="without any measurement"):
         SelfDeco("2es-1d", "resnet18", width=0.25, prior="linear")(rgb, torch.zeros_like(sparse))
@@ -226,7 +226,7 @@ def test_a_perfect_warp_with_out_of_view_pixels_has_no_photometric_error():
 
 
 def test_lambda_p_zero_switches_the_photometric_term_off(data_root):
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out="unused", size=(64, 48), pose="gt",
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out="unused", size=(48, 64), pose="gt",
                             batch_size=2, lambda_p=0.0, progress=False)
     tr = train.Trainer.__new__(train.Trainer)  # only the loss, no run folder
     tr.cfg = cfg
@@ -270,10 +270,10 @@ def test_brightness_jitter_is_a_factor(data_root):
 
 
 def test_crop_reaches_the_dataset_with_exact_intrinsics(data_root, tmp_path):
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
-                            crop=(48, 32), pose="gt", batch_size=2, progress=False, augment=False)
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
+                            crop=(32, 48), pose="gt", batch_size=2, progress=False, augment=False)
     tr = train.Trainer(cfg)
-    assert tr.dataset.crop == (48, 32)
+    assert tr.dataset.crop == (32, 48)
     item = tr.dataset[0]
     assert item["rgb"].shape == (3, 32, 48) and item["prior"].shape == (2, 32, 48)
     seq = tr.dataset.sequences[0]
@@ -282,7 +282,7 @@ def test_crop_reaches_the_dataset_with_exact_intrinsics(data_root, tmp_path):
 
 
 def test_batch_larger_than_the_data_is_a_clear_error(data_root, tmp_path):
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
                             pose="gt", batch_size=5, progress=False)
     with pytest.raises(ValueError, match="batch_size: 5 is more than the 4 training samples"):
         train.Trainer(cfg)
@@ -296,7 +296,7 @@ def test_cli_flags_are_exactly_the_config_fields():
     sub = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._group_actions[0])))
     t = sub.choices["train"]
     dests = {a.dest for a in t._actions} - {"help", "data", "out", "config", "resume"}
-    fields = {f.name for f in dataclasses.fields(train.TrainConfig)} - {"data", "out"}
+    fields = {f.name for f in dataclasses.fields(train.TrainConfig)} - {"data", "out", "config_version"}
     assert dests == fields
     help_text = t.format_help()
     for f in dataclasses.fields(train.TrainConfig):
@@ -332,7 +332,7 @@ def test_cli_train_uses_the_recipe_and_none_clears_a_field(data_root, tmp_path, 
     assert "recipe: cpu" in capsys.readouterr().out
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["recipe"] == "cpu" and cfg["prior"] is None and cfg["holdout"] is None and cfg["init_depth"] == 3.0
-    assert cfg["crop"] == [48, 32] and cfg["full_res"] is False and cfg["width"] == 0.25
+    assert cfg["crop"] == [32, 48] and cfg["size"] == [48, 64] and cfg["full_res"] is False and cfg["width"] == 0.25
     with pytest.raises(SystemExit):
         cli.main(["train", str(data_root), "--out", str(out), "--holdout", "0.1"])
 
@@ -340,14 +340,14 @@ def test_cli_train_uses_the_recipe_and_none_clears_a_field(data_root, tmp_path, 
 def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_path):
     import warnings
 
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
                             pose="gt", batch_size=2, steps=1, progress=False)
     train.Trainer(cfg).fit()
     ckpt = train.load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     lo, hi = ckpt["density"]  # the (min, max) measured-pixel fraction of the training inputs
     assert 0 < lo <= hi < 1
-    pred = train.ModelPredictor(tmp_path / "run" / "checkpoint.pt")
-    item = SequenceDataset(data_root, pose="gt", size=(64, 48))[0]
+    pred = predict.ModelPredictor(tmp_path / "run" / "checkpoint.pt")
+    item = SequenceDataset(data_root, pose="gt", size=(48, 64))[0]
     rgb = (item["rgb"].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
     sparse = item["sparse"][0].numpy()
     with warnings.catch_warnings():
@@ -355,10 +355,10 @@ def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_p
         pred(rgb, sparse)  # the training density: no warning
     few = np.zeros_like(sparse)
     few[10:40:10, 10:60:10] = 2.0  # 15 points: far below the training density
-    assert (few > 0).mean() < lo / train.ModelPredictor.DENSITY_TOLERANCE
-    pred = train.ModelPredictor(tmp_path / "run" / "checkpoint.pt")
+    assert (few > 0).mean() < lo / predict.ModelPredictor.DENSITY_TOLERANCE
+    pred = predict.ModelPredictor(tmp_path / "run" / "checkpoint.pt")
     with pytest.warns(UserWarning, match="training data's range"):
-        for _ in range(train.ModelPredictor.MIN_INPUTS):  # consistently too sparse: warns by the 5th input
+        for _ in range(predict.ModelPredictor.MIN_INPUTS):  # consistently too sparse: warns by the 5th input
             pred(rgb, few)
 
 
@@ -368,7 +368,7 @@ def test_predictor_density_check_uses_the_training_range_and_reads_old_checkpoin
     import warnings
 
     def fresh():
-        pred = train.ModelPredictor.__new__(train.ModelPredictor)
+        pred = predict.ModelPredictor.__new__(predict.ModelPredictor)
         pred.checkpoint, pred._warned, pred._densities, pred.train_density = "x", False, [], (0.025, 0.17)
         return pred
 
@@ -391,9 +391,9 @@ def test_predictor_density_check_uses_the_training_range_and_reads_old_checkpoin
         pred._check_density(sparse_every(200))
     with pytest.warns(UserWarning, match="the sparse input has 0.25%.*outside 6x"):
         fresh()._check_density(sparse_every(400))  # one grossly sparse frame warns at once
-    assert train.ModelPredictor.density_range(0.1) == pytest.approx((0.1 / 1.5, 0.15))
-    assert train.ModelPredictor.density_range([0.02, 0.2]) == (0.02, 0.2)
-    assert train.ModelPredictor.density_range(None) is None
+    assert predict.ModelPredictor.density_range(0.1) == pytest.approx((0.1 / 1.5, 0.15))
+    assert predict.ModelPredictor.density_range([0.02, 0.2]) == (0.02, 0.2)
+    assert predict.ModelPredictor.density_range(None) is None
 
 
 @pytest.mark.parametrize("in_encoder", [True, False])
@@ -412,21 +412,21 @@ def test_pac_placement_inside_the_depth_encoder(in_encoder):
 
 
 def test_checkpoints_from_before_a_field_existed_load_as_they_were_built(data_root, tmp_path):
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
                             pose="gt", batch_size=2, steps=1, progress=False)
     train.Trainer(cfg).fit()
     path = tmp_path / "run" / "checkpoint.pt"
-    assert train.load_model(path).pac_in_encoder is True
+    assert predict.load_model(path).pac_in_encoder is True
     ckpt = train.load_checkpoint(path)
     old = json.loads(ckpt["config"])
     del old["pac_in_encoder"]
     ckpt["config"] = json.dumps(old)
     torch.save(ckpt, path)
-    assert train.load_model(path).pac_in_encoder is False  # the behaviour before the field existed
+    assert predict.load_model(path).pac_in_encoder is False  # the behaviour before the field existed
 
 
 def test_training_data_beyond_max_depth_is_a_clear_error(data_root, tmp_path):
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(64, 48),
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
                             pose="gt", batch_size=2, steps=1, progress=False, max_depth=1.0, min_depth=0.05)
     with pytest.raises(ValueError, match="max-depth 90"):
         train.Trainer(cfg)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import synthetic, train
+from selfdeco_lite import predict, synthetic, train
 from selfdeco_lite.train import EpochSampler, NonFiniteLossError, Trainer, load_checkpoint, load_config
 
 
@@ -32,7 +32,7 @@ def data_root(tmp_path_factory) -> Path:
 
 
 def make_cfg(data_root: Path, out: Path, steps: int, **kw) -> train.TrainConfig:
-    opts = dict(data=str(data_root), out=str(out), encoder="resnet18", width=0.125, size=(64, 48), batch_size=2,
+    opts = dict(data=str(data_root), out=str(out), encoder="resnet18", width=0.125, size=(48, 64), batch_size=2,
                 pose="gt", progress=False, steps=steps, log_every=1, checkpoint_every=100,
                 lr_schedule_unit="step", lr_halve_every=3)  # the learning rate changes within the runs
     return load_config(**{**opts, **kw})
@@ -89,9 +89,15 @@ def test_epoch_sampler_splits_between_ranks(n):
 
 def test_load_config_from_files_and_overrides(tmp_path):
     toml = tmp_path / "run.toml"
-    toml.write_text('data = "d"\nsize = [64, 48]\nbatch_size = 3\nbetas = [0.8, 0.9]\n')
+    toml.write_text('config_version = 2\ndata = "d"\nsize = [48, 64]\nbatch_size = 3\nbetas = [0.8, 0.9]\n')
     cfg = load_config(toml, batch_size=None, lr=2e-4)
-    assert cfg.size == (64, 48) and cfg.betas == (0.8, 0.9) and cfg.batch_size == 3 and cfg.lr == 2e-4
+    assert cfg.size == (48, 64) and cfg.betas == (0.8, 0.9) and cfg.batch_size == 3 and cfg.lr == 2e-4
+    old = tmp_path / "old.toml"  # a file from before (H, W): refused unless it says which order it uses
+    old.write_text('data = "d"\nsize = [64, 48]\n')
+    with pytest.raises(ValueError, match=r"config_version.*\(W, H\)"):
+        load_config(old)
+    old.write_text('config_version = 1\ndata = "d"\nsize = [64, 48]\ncrop = [32, 24]\n')
+    assert load_config(old).size == (48, 64) and load_config(old).crop == (24, 32)
     js = tmp_path / "run.json"
     js.write_text(json.dumps({"data": "d", "offsets": [-2, 2]}))
     assert load_config(js, batch_size=5).offsets == (-2, 2)
@@ -146,7 +152,7 @@ def test_checkpoint_contents(data_root, tmp_path):
     assert (ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]) == (4, 1, 1)
     assert {"torch", "numpy", "python"} <= set(ckpt["rng"])
     assert json.loads(ckpt["config"])["steps"] == 4
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["size"] == [64, 48]
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["size"] == [48, 64]
     model = train.build_model(cfg)
     model.load_state_dict(ckpt["model"])  # the "model" entry is a plain state dict
     for k, v in tr.model.state_dict().items():
@@ -154,7 +160,7 @@ def test_checkpoint_contents(data_root, tmp_path):
     assert ckpt["optimizer"]["state"] and ckpt["scheduler"]["last_epoch"] == 4
     assert not [p for p in path.parent.iterdir() if ".tmp" in p.name]  # atomic: no temporary file left
     assert (tmp_path / "run" / "curves.png").is_file()
-    loaded = train.load_model(path)
+    loaded = predict.load_model(path)
     assert not loaded.training
     x, s = torch.rand(1, 3, 48, 64), torch.zeros(1, 1, 48, 64)
     with torch.no_grad():
@@ -268,7 +274,7 @@ DRIVER = textwrap.dedent("""
             return super().__enter__()
     io.atomic_write = Recording
     train.open = lambda p, *a, **k: (writes.append(os.path.basename(p)), open(p, *a, **k))[1]
-    cfg = train.load_config(data=data, out=out, encoder="resnet18", width=0.125, size=(64, 48), batch_size=2,
+    cfg = train.load_config(data=data, out=out, encoder="resnet18", width=0.125, size=(48, 64), batch_size=2,
                             pose="gt", progress=False, steps=3, log_every=1, checkpoint_every=2)
     tr = train.Trainer(cfg)
     init = {k: v.clone() for k, v in tr.model.state_dict().items()}

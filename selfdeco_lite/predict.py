@@ -1,0 +1,110 @@
+"""Inference: a trained checkpoint as a depth-completion predictor.
+
+:func:`load_model` rebuilds the network of a checkpoint written by :class:`selfdeco_lite.train.Trainer` (or the
+shipped one, :mod:`selfdeco_lite.pretrained`); :class:`ModelPredictor` wraps it as the evaluation predictor
+``(rgb (H, W, 3) uint8, sparse (H, W) metres, K) -> depth (H, W) metres`` and warns when the input's density
+differs from the training data's. ``python -m selfdeco_lite predict`` runs it on one frame.
+
+Notebook: 07_training (a trained run), 08_evaluation_nyuv2_kitti (evaluated next to the classical fills).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .train import _TUPLE_KEYS, TrainConfig, build_model, load_checkpoint, upgrade_config
+from .utils import image_to_tensor
+
+__all__ = ["load_model", "ModelPredictor", "load_predictor"]
+
+
+_ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": None, "prior_reach": 0.0}
+"""How the network was built before these config fields existed (older checkpoints lack them)."""
+
+
+def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu") -> torch.nn.Module:
+    """The trained network of a checkpoint (a path, or a dict from :func:`load_checkpoint`), in eval mode on ``device``."""
+    ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint, map_location=device)
+    saved = upgrade_config(json.loads(ckpt["config"]))  # older checkpoints: sizes were (W, H)
+    for key, before in _ARCHITECTURE_BEFORE.items():  # checkpoints written before the field existed
+        saved.setdefault(key, before)
+    cfg = TrainConfig(**{**saved, "imagenet_weights": None})
+    for key in _TUPLE_KEYS:
+        if getattr(cfg, key) is not None:
+            setattr(cfg, key, tuple(getattr(cfg, key)))
+    model = build_model(cfg)
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval()
+
+
+class ModelPredictor:
+    """A trained model as an evaluation predictor: ``(rgb (H,W,3) uint8, sparse (H,W) m, K) -> depth (H,W)``.
+
+    The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
+    Density check: unnormalised sparse convolutions respond to the density of the input (measured pixels
+    per pixel), so e.g. training at 640x480 and evaluating 500 points on the 304x228 NYUv2 crop (4.4x
+    denser) is a different input distribution. The reference is the range seen in training (the
+    checkpoint's ``density`` = (min, max)), since the frames of one LiDAR sequence vary by up to 7x (a wall
+    close to the camera: the synthetic rooms' 2.5 %-17 %). A ``UserWarning`` is raised once, when the
+    *median* density of the inputs seen so far lies more than ``DENSITY_TOLERANCE`` outside that range,
+    from the ``MIN_INPUTS``-th input on; before that only a gross mismatch (``2 * DENSITY_TOLERANCE``) warns,
+    so that one unusual frame of the right kind of data does not.
+    """
+
+    DENSITY_TOLERANCE = 3.0
+    MIN_INPUTS = 5
+
+    def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
+        self.checkpoint = str(checkpoint)
+        self.device = torch.device(device)
+        ckpt = load_checkpoint(checkpoint, map_location=self.device)
+        self.model = load_model(ckpt, self.device)
+        self.train_density = self.density_range(ckpt.get("density"))
+        self._warned = False
+        self._densities: list[float] = []
+
+    @staticmethod
+    def density_range(stored: float | tuple[float, float] | None) -> tuple[float, float] | None:
+        """A checkpoint's ``density`` as (min, max); checkpoints before the range was stored hold the mean,
+        taken as mean/1.5 .. mean*1.5 (with the tolerance: the old 3x around the mean)."""
+        if stored is None:
+            return None
+        if isinstance(stored, (int, float)):
+            return stored / 1.5, stored * 1.5
+        lo, hi = stored
+        return float(lo), float(hi)
+
+    def _check_density(self, sparse: np.ndarray) -> None:
+        if self._warned or not self.train_density:
+            return
+        self._densities.append(float((np.asarray(sparse) > 0).mean()))
+        n, density = len(self._densities), float(np.median(self._densities))
+        tol = self.DENSITY_TOLERANCE * (1 if n >= self.MIN_INPUTS else 2)
+        lo, hi = self.train_density
+        if not lo / tol <= density <= hi * tol:
+            self._warned = True
+            what = "the sparse input has" if n == 1 else f"the {n} sparse inputs so far have a median of"
+            warnings.warn(f"{self.checkpoint}: {what} {density:.2%} measured pixels, outside {tol:g}x the training "
+                          f"data's range {lo:.2%}-{hi:.2%}; the model was trained on a different density (another "
+                          "image size or sampling?) and may be off. Evaluate at the training geometry.",
+                          UserWarning, stacklevel=3)
+
+    @torch.no_grad()
+    def __call__(self, rgb: np.ndarray, sparse: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
+        self._check_density(sparse)
+        x = image_to_tensor(rgb, self.device)
+        s = torch.from_numpy(np.ascontiguousarray(sparse, dtype=np.float32))[None, None].to(self.device)
+        return self.model(x, s)["depth"][0, 0].cpu().numpy()
+
+    def describe(self) -> str:
+        return f"checkpoint({self.checkpoint})"
+
+
+def load_predictor(checkpoint: str | Path, device: str | torch.device = "cpu") -> ModelPredictor:
+    """A checkpoint as a predictor (what :func:`selfdeco_lite.evaluate.make_predictor` builds for ``--checkpoint``)."""
+    return ModelPredictor(checkpoint, device)
