@@ -81,7 +81,8 @@ def step_selection(args) -> int:
         return 1
     dl.extract_once(got[0], root, progress=not args.quiet)
     sel = kitti.find_kitti_val_selection(root)
-    counts = {d: sum(1 for _ in (sel / d).iterdir()) for d in ("image", "velodyne_raw", "groundtruth_depth", "intrinsics")}
+    counts = {d: sum(1 for _ in (sel / d).iterdir())
+              for d in ("image", "velodyne_raw", "groundtruth_depth", "intrinsics")}
     if set(counts.values()) != {SELECTION_COUNT}:
         print(f"error: expected {SELECTION_COUNT} files in each folder of {sel}, found {counts}", file=sys.stderr)
         return 1

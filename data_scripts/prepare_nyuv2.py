@@ -88,7 +88,8 @@ def step_labeled(args) -> int:
     if problems:
         return 1
     print(f"NYUv2 labeled: {nyuv2.NYU_NUM_LABELED} images, {nyuv2.NYU_NUM_TEST} official test indices in {args.root}")
-    print(f"evaluate with: python -m selfdeco_lite evaluate {args.root} --protocol nyuv2 --baseline ipbasic --samples 500")
+    print(f"evaluate with: python -m selfdeco_lite evaluate {args.root} "
+          "--protocol nyuv2 --baseline ipbasic --samples 500")
     return 0
 
 
@@ -105,7 +106,8 @@ def step_sequences(args) -> int:
     n_train = sum(sum(1 for _ in s.glob("*.h5")) for s in scenes)
     print(f"HDF5 archive: {len(scenes)} training scenes with {n_train} frames, {n_val} val/official frames")
     if n_val != nyuv2.NYU_NUM_TEST or not scenes:
-        print(f"error: expected {nyuv2.NYU_NUM_TEST} files in val/official and training scenes in {src}", file=sys.stderr)
+        print(f"error: expected {nyuv2.NYU_NUM_TEST} files in val/official and training scenes in {src}",
+              file=sys.stderr)
         return 1
     if args.delete_archives:
         archive.unlink(missing_ok=True)
@@ -124,7 +126,8 @@ def dry_run(args) -> int:
     if "sequences" in args.what:
         dl.print_plan([_with_url(HDF5, args.mirror_hdf5)], args.root / "downloads",
                       extra=[f"then: safe extraction to {args.root / 'nyudepthv2'}, sequence folders under "
-                             f"{args.root / 'sequences' / 'train'} ({args.samples} samples per frame, size {args.size})"])
+                             f"{args.root / 'sequences' / 'train'} ({args.samples} samples per frame, "
+                             f"size {args.size})"])
     return 0
 
 

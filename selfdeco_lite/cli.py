@@ -107,9 +107,11 @@ def _add_poses(sub: argparse._SubParsersAction) -> None:
         description="Estimate T_s_t for every frame and offset of every sequence folder under DATA and cache them in "
                     "<seq>/poses_pnp_<method>.json (resumable; training reads the cache).")
     p.add_argument("data", type=Path, help="a sequence folder or a folder of them")
-    p.add_argument("--method", choices=keypoints.METHODS, default=keypoints.DEFAULT_METHOD, help="keypoints (default: %(default)s)")
+    p.add_argument("--method", choices=keypoints.METHODS, default=keypoints.DEFAULT_METHOD,
+                   help="keypoints (default: %(default)s)")
     p.add_argument("--offsets", type=int, nargs="+", default=[-1, 1], help="source offsets (default: -1 1)")
-    p.add_argument("--max-keypoints", type=int, default=keypoints.DEFAULT_MAX_KEYPOINTS, help="per image (default: %(default)s)")
+    p.add_argument("--max-keypoints", type=int, default=keypoints.DEFAULT_MAX_KEYPOINTS,
+                   help="per image (default: %(default)s)")
     p.add_argument("--weights", type=Path, default=None, help="weights file (required for r2d2: r2d2_WASF_N16.pt)")
     p.add_argument("--device", default="cpu", help="torch device for xfeat / r2d2 (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="recompute existing caches")
@@ -257,7 +259,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                                    "the paper's on CUDA, the CPU recipe otherwise). Runs unchanged under torchrun "
                                    "--nproc_per_node=K for multi-GPU / multi-process.")
     t.add_argument("data", type=Path, help="folder of sequence folders to train on")
-    t.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, config.json, log.csv, curves.png")
+    t.add_argument("--out", type=Path, required=True,
+                   help="run folder: checkpoint.pt, config.json, log.csv, curves.png")
     t.add_argument("--config", type=Path, help="TOML/JSON file with TrainConfig fields")
     t.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly where it stopped")
     add_config_arguments(t)
@@ -292,8 +295,8 @@ def _run_train(args: argparse.Namespace) -> int:
 def _add_predict(sub: argparse._SubParsersAction) -> None:
     """predict --checkpoint C --rgb IMG --sparse PNG --out PNG"""
     p = sub.add_parser("predict", help="complete one sparse depth map with a trained model",
-                       description="Run a trained checkpoint on one RGB image and its sparse depth PNG (uint16, m x 256) "
-                                   "and write the dense depth as a PNG in the same encoding.")
+                       description="Run a trained checkpoint on one RGB image and its sparse depth PNG "
+                                   "(uint16, m x 256) and write the dense depth as a PNG in the same encoding.")
     p.add_argument("--checkpoint", type=Path, required=True, help="RUN/checkpoint.pt")
     p.add_argument("--rgb", type=Path, required=True, help="colour image")
     p.add_argument("--sparse", type=Path, required=True, help="sparse depth PNG, same size")
@@ -333,13 +336,15 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("data", type=Path, metavar="DATA", help="data to evaluate on (see the protocols above)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, metavar="C", help="a trained model's checkpoint.pt")
-    src.add_argument("--baseline", choices=baselines.BASELINES, help="a classical baseline: nearest-neighbour fill or IP-Basic")
+    src.add_argument("--baseline", choices=baselines.BASELINES,
+                     help="a classical baseline: nearest-neighbour fill or IP-Basic")
     p.add_argument("--protocol", choices=("folder", "nyuv2", "kitti"), default="folder", help="default: folder")
     p.add_argument("--samples", type=int, default=500, metavar="N",
                    help="NYUv2: sparse samples per image (the paper: 200 or 500; default 500)")
     p.add_argument("--seed", type=int, default=0, help="NYUv2: seed of the sparse sampling (default 0)")
     p.add_argument("--split", type=Path, metavar="FILE",
-                   help="NYUv2: splits.mat or a text list of 1-based test indices (default: splits.mat next to the .mat)")
+                   help="NYUv2: splits.mat or a text list of 1-based test indices "
+                        "(default: splits.mat next to the .mat)")
     p.add_argument("--size", choices=("crop", "native"), default="crop",
                    help="NYUv2: 228x304 protocol crop (default) or native 480x640")
     p.add_argument("--max-depth", type=float, default=None, metavar="M",
@@ -379,7 +384,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
                              max_depth=cap, limit=args.limit, progress=show)
     elif args.protocol == "kitti":
         if args.max_depth is not None:
-            print("note: the KITTI protocol evaluates every ground-truth pixel; --max-depth is ignored", file=sys.stderr)
+            print("note: the KITTI protocol evaluates every ground-truth pixel; --max-depth is ignored",
+                  file=sys.stderr)
         res = evaluate_kitti(args.data, predictor, limit=args.limit, progress=show)
     else:
         res = evaluate_folder(args.data, predictor, max_depth=cap, limit=args.limit, progress=show)

@@ -60,7 +60,8 @@ def make_predictor(baseline: str | None = None, checkpoint: str | Path | None = 
         raise ValueError("make_predictor: give exactly one of baseline=, checkpoint= or predictor=")
     if predictor is not None:
         if not callable(predictor):
-            raise ValueError(f"predictor: expected a callable (rgb, sparse, K) -> depth, got {type(predictor).__name__}")
+            raise ValueError("predictor: expected a callable (rgb, sparse, K) -> depth, "
+                             f"got {type(predictor).__name__}")
         return predictor
     if baseline is not None:
         return make_baseline(baseline, max_depth=max_depth)
@@ -255,7 +256,8 @@ def evaluate_kitti(root: str | Path, predictor: Predictor, quantize: bool = True
         f = kitti.read_kitti_selection_frame(frame)
         pred = predict(predictor, f["rgb"], f["sparse"], f["K"])
         if quantize:
-            pred = np.round(np.clip(np.nan_to_num(pred, nan=0.0), 0.0, io.MAX_DEPTH_PNG) * io.DEPTH_SCALE) / io.DEPTH_SCALE
+            pred = (np.round(np.clip(np.nan_to_num(pred, nan=0.0), 0.0, io.MAX_DEPTH_PNG) * io.DEPTH_SCALE)
+                    / io.DEPTH_SCALE)
         pred = kitti_interpolate_background(pred)
         per_image.append({"name": f["name"], **depth_metrics(pred, f["gt"])})
     settings = {"root": str(kitti.find_kitti_val_selection(root)), "frames": len(frames), "quantize": quantize}

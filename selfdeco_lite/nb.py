@@ -34,8 +34,9 @@ def setup(seed: int = 0, threads: int = 1, figsize: tuple[float, float] = (8.0, 
 
     Seeds everything, fixes torch / OpenCV thread counts (results and speed then do not depend on the
     machine's core count; one thread by default: notebook tensors are small, and inside a Jupyter kernel
-    two spinning OpenMP threads on two cores made a training step 0.2 s -> 1.9 s, measured), sets a fixed figure size and a low dpi (small stored PNGs), short NumPy
-    and torch print formats, and silences tqdm bars (``SELFDECO_PROGRESS=0``).
+    two spinning OpenMP threads on two cores made a training step 0.2 s -> 1.9 s, measured), sets a fixed
+    figure size and a low dpi (small stored PNGs), short NumPy and torch print formats, and silences tqdm
+    bars (``SELFDECO_PROGRESS=0``).
     """
     import cv2
     import matplotlib

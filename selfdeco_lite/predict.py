@@ -28,7 +28,8 @@ _ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": Non
 
 
 def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu") -> torch.nn.Module:
-    """The trained network of a checkpoint (a path, or a dict from :func:`load_checkpoint`), in eval mode on ``device``."""
+    """The trained network of a checkpoint (a path, or a dict from :func:`load_checkpoint`), in eval mode
+    on ``device``."""
     ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint, map_location=device)
     saved = upgrade_config(json.loads(ckpt["config"]))  # older checkpoints: sizes were (W, H)
     for key, before in _ARCHITECTURE_BEFORE.items():  # checkpoints written before the field existed

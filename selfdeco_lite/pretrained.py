@@ -133,7 +133,8 @@ def _card_markdown(c: dict) -> str:
         "PnP-RANSAC poses, no ground truth) on the project's synthetic rooms. It is a teaching artefact: it has",
         "seen only synthetic rooms with a simulated 16-beam LiDAR, not real sensors.", "",
         f"- Built by: `{c['command']}` (commit `{c['commit']}`), {c['train_seconds'] / 60:.1f} minutes of training "
-        f"({c['threads']} thread{'s' if c['threads'] > 1 else ''}) for {c['steps']} steps at {r['width']}x{r['height']}, "
+        f"({c['threads']} thread{'s' if c['threads'] > 1 else ''}) for {c['steps']} steps "
+        f"at {r['width']}x{r['height']}, "
         f"batch {c['config']['batch_size']}." + (f" {c['note']}" if c.get("note") else ""),
         f"- Training data: `synthetic.write_synthetic_dataset(..., {r['train']['sequences']}, seed="
         f"{r['train']['seed']}, frames={r['train']['frames']}, width={r['width']}, height={r['height']})`; "

@@ -90,7 +90,8 @@ def markdown_table(rows: Sequence[dict | Sequence], digits: int = 3, header: Seq
 
 
 def progress_enabled(progress: bool | None = None) -> bool:
-    """Whether to draw a progress bar: not if ``progress`` is ``False`` or the environment has ``SELFDECO_PROGRESS=0``."""
+    """Whether to draw a progress bar: not if ``progress`` is ``False`` or the environment has
+    ``SELFDECO_PROGRESS=0``."""
     return progress is not False and os.environ.get(PROGRESS_ENV, "1") != "0"
 
 

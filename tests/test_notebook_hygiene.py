@@ -64,7 +64,8 @@ def _marker_problems(where: str, src: str) -> list[str]:
         n_lead += 1
     for k, line in enumerate(lines[n_lead:], start=n_lead + 1):
         if ANY_MARKER.search(line):
-            problems.append(f"{where}, line {k}: nbval marker not as a '# NBVAL_...' line at the start of the cell: {line.strip()!r}")
+            problems.append(f"{where}, line {k}: nbval marker not as a '# NBVAL_...' line at the start of the cell: "
+                            f"{line.strip()!r}")
     return problems
 
 
@@ -282,7 +283,8 @@ BAD = {
     "skip tag": (_set(3, metadata={"tags": ["nbval-skip"]}), "cell tag 'nbval-skip'"),
     "shell cell": (_append_line(3, "!ls data"), "shell or install magic"),
     "pip magic": (_append_line(3, "%pip install kornia"), "shell or install magic"),
-    "pip install": (_append_line(3, "import subprocess; subprocess.run('pip install kornia', shell=True)"), "installs packages"),
+    "pip install": (_append_line(3, "import subprocess; subprocess.run('pip install kornia', shell=True)"),
+                    "installs packages"),
     "urllib": (_append_line(3, "import urllib.request"), "downloads"),
     "requests": (_append_line(3, "import requests"), "downloads"),
     "wget": (_append_line(3, "wget.download(url)"), "downloads"),

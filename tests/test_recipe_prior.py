@@ -121,7 +121,8 @@ def test_prior_maps_mark_the_convex_hull():
     fill, mask = prior_maps(s, "linear", reach=0.0)
     assert mask[5:16, 5:26].all() and mask.sum() == 11 * 21  # the hull is the rectangle
     _, w = prior_maps(s, "linear", reach=0.2)  # r = 0.2 * hypot(20, 30) = 7.2 px
-    assert (w[5:16, 5:26] == 1).all() and 0 < w[0, 29] < 1 and w[0, 0] == pytest.approx(1 - np.hypot(5, 5) / (0.2 * np.hypot(20, 30)), abs=1e-5)
+    assert ((w[5:16, 5:26] == 1).all() and 0 < w[0, 29] < 1
+            and w[0, 0] == pytest.approx(1 - np.hypot(5, 5) / (0.2 * np.hypot(20, 30)), abs=1e-5))
     r = 0.2 * np.hypot(20, 30)
     assert w[5, 28] == pytest.approx(1 - 3 / r, abs=1e-5)  # 3 px right of the point (5, 25)
     assert w[19, 0] == pytest.approx(max(0.0, 1 - np.hypot(4, 5) / r), abs=1e-5)

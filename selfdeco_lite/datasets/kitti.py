@@ -44,7 +44,8 @@ def read_kitti_velodyne(path: str | os.PathLike) -> np.ndarray:
         raise FileNotFoundError(f"velodyne scan not found: {path}")
     raw = np.fromfile(path, dtype="<f4")
     if raw.size % 4:
-        raise ValueError(f"{path}: {raw.size} float32 values is not a multiple of 4 (x, y, z, reflectance); truncated file?")
+        raise ValueError(f"{path}: {raw.size} float32 values is not a multiple of 4 (x, y, z, reflectance); "
+                         "truncated file?")
     return raw.reshape(-1, 4)
 
 
@@ -78,7 +79,8 @@ class KittiCalib:
     image_size: tuple[int, int]  # (H, W) of the rectified images (S_rect_02)
 
 
-def read_kitti_calib(cam_to_cam_file: str | os.PathLike, velo_to_cam_file: str | os.PathLike, camera: int = 2) -> KittiCalib:
+def read_kitti_calib(cam_to_cam_file: str | os.PathLike, velo_to_cam_file: str | os.PathLike,
+                     camera: int = 2) -> KittiCalib:
     """Intrinsics and LiDAR extrinsics of a rectified KITTI camera (default: camera 2, left colour).
 
     KITTI projects a Velodyne point by ``x = P_rect_0c @ R_rect_00 @ T_cam0_velo @ X``. With
@@ -172,7 +174,8 @@ def list_kitti_val_selection(root: str | os.PathLike) -> list[KittiSelectionFram
     incomplete = [(k, sorted(set(_SEL_DIRS) - set(v))) for k, v in sorted(found.items()) if len(v) != len(_SEL_DIRS)]
     if incomplete:
         (drive, frame, cam), missing = incomplete[0]
-        raise ValueError(f"{sel}: {len(incomplete)} frame(s) lack files, e.g. {drive} frame {frame} {cam} has no {missing}")
+        raise ValueError(f"{sel}: {len(incomplete)} frame(s) lack files, e.g. {drive} frame {frame} {cam} "
+                         f"has no {missing}")
     if not found:
         raise ValueError(f"{sel}: no frames")
     return [KittiSelectionFrame(d, f, c, **v) for (d, f, c), v in sorted(found.items())]
@@ -193,7 +196,8 @@ def read_kitti_selection_frame(frame: KittiSelectionFrame) -> dict:
 
 
 def list_kitti_dc_drives(depth_root: str | os.PathLike) -> dict[str, str]:
-    """``{drive: split}`` for every drive of the extracted depth archives (``depth_root/{train,val}/<drive>/proj_depth``)."""
+    """``{drive: split}`` for every drive of the extracted depth archives
+    (``depth_root/{train,val}/<drive>/proj_depth``)."""
     depth_root = Path(depth_root)
     out = {}
     for split in ("train", "val"):
@@ -242,7 +246,8 @@ def convert_kitti_drive(raw_root: str | os.PathLike, depth_root: str | os.PathLi
     proj = depth_root / splits[0] / drive / "proj_depth"
     sparse_dir, gt_dir = proj / "velodyne_raw" / cam, proj / "groundtruth" / cam
     rgb_dir = raw_root / date / drive / cam / "data"
-    for d, what in ((sparse_dir, "data_depth_velodyne"), (gt_dir, "data_depth_annotated"), (rgb_dir, "the raw drive zip")):
+    for d, what in ((sparse_dir, "data_depth_velodyne"), (gt_dir, "data_depth_annotated"),
+                    (rgb_dir, "the raw drive zip")):
         if not d.is_dir():
             raise FileNotFoundError(f"{d} not found (from {what})")
     calib = read_kitti_calib(raw_root / date / "calib_cam_to_cam.txt", raw_root / date / "calib_velo_to_cam.txt",
@@ -251,10 +256,12 @@ def convert_kitti_drive(raw_root: str | os.PathLike, depth_root: str | os.PathLi
     g_ids = {int(p.stem) for p in gt_dir.glob("*.png")}
     ids = sorted(s_ids & g_ids)[:max_frames]
     if not ids:
-        raise ValueError(f"{drive}: no frame has both velodyne_raw and groundtruth ({len(s_ids)} and {len(g_ids)} files)")
+        raise ValueError(f"{drive}: no frame has both velodyne_raw and groundtruth "
+                         f"({len(s_ids)} and {len(g_ids)} files)")
     missing = [i for i in ids if not (rgb_dir / f"{i:010d}.png").is_file()]
     if missing:
-        raise FileNotFoundError(f"{rgb_dir}: {len(missing)} annotated frame(s) have no image, e.g. {missing[0]:010d}.png")
+        raise FileNotFoundError(f"{rgb_dir}: {len(missing)} annotated frame(s) have no image, "
+                                f"e.g. {missing[0]:010d}.png")
     written = []
     for k, run in enumerate(_runs(ids)):
         dst = out / (f"{drive}_{cam}" + (f"_part{k}" if k else ""))

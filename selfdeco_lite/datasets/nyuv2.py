@@ -212,7 +212,8 @@ def nyuv2_protocol(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray = NYU_K, si
     """
     rgb, depth = np.asarray(rgb), np.asarray(depth, dtype=np.float32)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or depth.shape != rgb.shape[:2]:
-        raise ValueError(f"rgb/depth: expected (H, W, 3) and (H, W) of the same size, got {rgb.shape} and {depth.shape}")
+        raise ValueError("rgb/depth: expected (H, W, 3) and (H, W) of the same size, "
+                         f"got {rgb.shape} and {depth.shape}")
     if size == "native":
         return rgb.copy(), depth.copy(), np.array(K, dtype=np.float64)
     if size != "crop":
@@ -283,7 +284,8 @@ def convert_nyuv2_h5(src: str | os.PathLike, out: str | os.PathLike, split: str 
     src, out = Path(src), Path(out)
     root = src / split
     if not root.is_dir():
-        raise FileNotFoundError(f"{root} not found: expected the extracted archive 'nyudepthv2/' with {split}/<scene>/*.h5")
+        raise FileNotFoundError(f"{root} not found: expected the extracted archive 'nyudepthv2/' "
+                                f"with {split}/<scene>/*.h5")
     scene_dirs = sorted(p for p in root.iterdir() if p.is_dir() and (scenes is None or p.name in scenes))
     if not scene_dirs:
         raise ValueError(f"{root}: no scene folders" + (f" named {list(scenes)}" if scenes else ""))
