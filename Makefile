@@ -37,7 +37,7 @@ test-fast: setup
 test-lib: setup
 	$(BIN)/python -m pytest tests/ --durations=10
 
-test-notebooks: setup
+test-notebooks: setup  # nbval's settings: notebooks/conftest.py
 	$(BIN)/python -m pytest --nbval notebooks/ --durations=10
 
 ## Open the notebooks in JupyterLab (http://localhost:8888).

@@ -48,7 +48,7 @@ from selfdeco_lite import pose as P
 DEFAULT_R2D2 = Path(__file__).resolve().parents[2] / "shared" / "weights" / "r2d2" / "r2d2_WASF_N16.pt"
 
 
-def bench_method(seqs: list[sd.io.Sequence], method: str, weights: Path | None, offsets=(-1, 1),
+def bench_method(seqs: list[sd.io.SequenceFolder], method: str, weights: Path | None, offsets=(-1, 1),
                  options: P.PoseOptions | None = None, cache: dict | None = None) -> dict:
     """Accuracy and timing of one method over the pairs ``(t, t + offset)`` of ``seqs``.
 

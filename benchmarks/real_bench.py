@@ -25,6 +25,8 @@ import numpy as np
 import torch
 
 from selfdeco_lite import evaluate, io, train
+from selfdeco_lite.predict import ModelPredictor
+from selfdeco_lite.utils import markdown_table
 
 RUNS: dict[str, dict] = {
     "recipe": {},
@@ -72,7 +74,8 @@ def main() -> None:
     ap.add_argument("--far", type=float, default=5.0, help="radius in px for the far-from-points RMSE (default 5)")
     ap.add_argument("--out", type=Path, default=Path("runs/real_bench"), help="run folders and figures")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                    help="extra TrainConfig overrides for every run, JSON values (e.g. lambda_p=0 crop=[128,96])")
+                    help="extra TrainConfig overrides for every run, JSON values, sizes (H, W) "
+                         "(e.g. lambda_p=0 crop=[96,128])")
     ap.add_argument("--tag", default="", help="suffix of the run folders")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
@@ -97,7 +100,7 @@ def main() -> None:
         t0 = time.perf_counter()
         tr.fit()
         speed = tr.step * cfg.batch_size / (time.perf_counter() - t0)
-        predictor = train.ModelPredictor(out / "checkpoint.pt")
+        predictor = ModelPredictor(out / "checkpoint.pt")
         rows.append({"method": run + args.tag, "img/s": f"{speed:.1f}", "steps": tr.step,
                      **score(predictor, args.val_data, args.far)})
         print(rows[-1], flush=True)
@@ -107,7 +110,7 @@ def main() -> None:
     (args.out / "results.json").write_text(json.dumps(rows, indent=2))
     print(f"\n{args.val_data}: {args.budget:.0f} s of CPU training per run, {args.threads} threads, seed {args.seed} "
           f"(metres; rmse_far: pixels > {args.far:g} px from every sparse point)\n")
-    print(evaluate.markdown_table(rows))
+    print(markdown_table(rows))
 
 
 if __name__ == "__main__":

@@ -22,9 +22,11 @@ from pathlib import Path
 import torch
 
 from selfdeco_lite import evaluate, synthetic, train
-from selfdeco_lite.cli import _size
+from selfdeco_lite.cli import _size  # WxH text -> (H, W)
 from selfdeco_lite.data import collate
-from selfdeco_lite.pose import precompute_poses
+from selfdeco_lite.pose_cache import precompute_poses
+from selfdeco_lite.predict import ModelPredictor
+from selfdeco_lite.utils import markdown_table
 
 VARIANTS = ("1e-1d", "2e-1d", "2es-1d", "2es-1dp")
 
@@ -72,26 +74,26 @@ def main() -> None:
     rows = []
     for name in ("nn", "ipbasic"):
         predictor = evaluate.make_predictor(baseline=name, max_depth=synthetic.DEFAULT_MAX_DEPTH)
-        res = evaluate.evaluate_folder(val, predictor, show_progress=False)
+        res = evaluate.evaluate_folder(val, predictor, progress=False)
         rows.append({"method": name, "img/s (160x120)": "-", "steps": "-", **{k: res["mean"][k] for k in keys}})
     for variant in args.variants:
         recipe = {**train.CPU_RECIPE, "variant": variant, "pose": args.pose, "progress": False}
         if args.size is not None:
             recipe["size"] = args.size
         speed = throughput(train.load_config(None, data=str(data), out=str(tmp / f"speed_{variant}"),
-                                             **{**recipe, "size": (160, 120)}))
+                                             **{**recipe, "size": (120, 160)}))
         cfg = train.load_config(None, data=str(data), out=str(tmp / variant), time_limit=args.budget,
                                 steps=10**9, checkpoint_every=10**9, **recipe)
         tr = train.Trainer(cfg)
         tr.fit()
-        res = evaluate.evaluate_folder(val, train.ModelPredictor(tmp / variant / "checkpoint.pt"), show_progress=False)
+        res = evaluate.evaluate_folder(val, ModelPredictor(tmp / variant / "checkpoint.pt"), progress=False)
         rows.append({"method": f"SelfDeco {variant}", "img/s (160x120)": f"{speed:.2f}", "steps": tr.step,
                      **{k: res["mean"][k] for k in keys}})
         print(rows[-1], flush=True)
 
     print(f"\nheld-out synthetic sequences, {args.budget:.0f} s of training per variant, pose={args.pose}, "
           f"{args.threads} threads (metres; delta1 in %)\n")
-    print(evaluate.markdown_table(rows))
+    print(markdown_table(rows))
 
 
 if __name__ == "__main__":

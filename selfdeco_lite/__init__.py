@@ -9,11 +9,34 @@ shipped with the package), ``pretrained`` (the shipped synthetic-rooms model), `
 ``import selfdeco_lite as sd`` then ``sd.geometry.project(...)``.
 """
 
-from . import (baselines, data, datasets, evaluate, geometry, io, keypoints, losses, metrics, model, nb, pac, pose,
-               pose_cache, predict, pretrained, sample_data, sparse_conv, synthetic, train, utils, viz, warp)
+from . import (
+    baselines,
+    data,
+    datasets,
+    evaluate,
+    geometry,
+    io,
+    keypoints,
+    losses,
+    metrics,
+    model,
+    nb,
+    pac,
+    pose,
+    pose_cache,
+    predict,
+    pretrained,
+    sample_data,
+    sparse_conv,
+    synthetic,
+    train,
+    utils,
+    viz,
+    warp,
+)
 from .utils import moved_names
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 __all__ = ["baselines", "data", "datasets", "evaluate", "geometry", "io", "keypoints", "losses", "metrics", "model",
            "nb", "pac", "pose", "pose_cache", "predict", "pretrained", "sample_data", "sparse_conv", "synthetic",
            "train", "utils", "viz", "warp", "__version__"]

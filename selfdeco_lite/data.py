@@ -26,9 +26,10 @@ so it is the same whatever the number of workers or the order of loading; call :
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from collections.abc import Sequence as Seq
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence as Seq
 
 import cv2
 import numpy as np
@@ -146,7 +147,8 @@ class SequenceDataset(torch.utils.data.Dataset):
         if augment is not None and augment.holdout:
             lo, hi = augment.holdout
             if not 0 <= lo <= hi < 1:
-                raise ValueError(f"augment.holdout: expected a range 0 <= lo <= hi < 1 of point fractions, got {augment.holdout}")
+                raise ValueError("augment.holdout: expected a range 0 <= lo <= hi < 1 of point fractions, "
+                                 f"got {augment.holdout}")
         self.epoch = 0
         if pose == "gt":
             reader: PoseReader = gt_pose_reader
@@ -269,7 +271,8 @@ class SequenceDataset(torch.utils.data.Dataset):
         a = self.augment
         x = img[None]
         x = (x * float(rng.uniform(1 - a.brightness, 1 + a.brightness))).clamp(0, 1) if a.brightness else x
-        x = ke.adjust_contrast(x, float(rng.uniform(1 - a.contrast, 1 + a.contrast)), clip_output=True) if a.contrast else x
+        x = (ke.adjust_contrast(x, float(rng.uniform(1 - a.contrast, 1 + a.contrast)), clip_output=True)
+             if a.contrast else x)
         x = ke.adjust_saturation(x, float(rng.uniform(1 - a.saturation, 1 + a.saturation))) if a.saturation else x
         x = ke.adjust_hue(x, float(rng.uniform(-a.hue, a.hue)) * 2 * np.pi) if a.hue else x
         return x[0].clamp(0, 1)

@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import torch
 
 from . import io, synthetic, viz
@@ -54,7 +53,8 @@ def sequence_stats(seq: io.SequenceFolder) -> dict:
         both = valid & (gt > 0)
         stats["gt_density_%"] = 100 * (gt > 0).mean()
         stats["gt_range_m"] = f"{gt[gt > 0].min():.2f}-{gt.max():.2f}"
-        stats["sparse_vs_gt_median_abs_m"] = float(np.median(np.abs(sparse[both] - gt[both]))) if both.any() else float("nan")
+        stats["sparse_vs_gt_median_abs_m"] = (float(np.median(np.abs(sparse[both] - gt[both])))
+                                              if both.any() else float("nan"))
     return stats
 
 
@@ -182,9 +182,11 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
         evals.append({"method": name, **{k: res["mean"][k] for k in ("rmse", "mae", "abs_rel", "delta1")}})
 
     _log(progress, "[7/7] figures")
-    figs = [viz.save_figure(_frames_figure(io.read_sequence(p)), out / "figures" / f"{p.parent.name}_{p.name}_inputs.png")
+    figs = [viz.save_figure(_frames_figure(io.read_sequence(p)),
+                            out / "figures" / f"{p.parent.name}_{p.name}_inputs.png")
             for p in train_paths[:1] + val_paths[:1]]
-    figs.append(viz.save_figure(_prediction_figure(val_paths[0], predictors), out / "figures" / "prediction_vs_baselines.png"))
+    figs.append(viz.save_figure(_prediction_figure(val_paths[0], predictors),
+                                out / "figures" / "prediction_vs_baselines.png"))
     figs.append(viz.save_figure(viz.training_curves(run / "log.csv"), out / "figures" / "training_curves.png"))
 
     metrics = {"sequences": rows, "poses": poses, "training": {"steps": trainer.step, "seconds": train_s,

@@ -4,7 +4,7 @@ Notebook: 08_evaluation_nyuv2_kitti.
 
 A **predictor** is any callable ``(rgb (H, W, 3) uint8, sparse (H, W) metres, K (3, 3)) -> depth (H, W)
 metres`` (NumPy or torch). The classical baselines are predictors (:func:`selfdeco_lite.baselines.make_baseline`);
-a trained network becomes one through :func:`make_predictor` (see there for the extension point).
+a trained checkpoint becomes one through :func:`make_predictor` (:class:`selfdeco_lite.predict.ModelPredictor`).
 
 Every protocol returns the same dict (and ``--json`` writes it)::
 

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -315,18 +315,21 @@ class SequenceFolder:
             raise FileNotFoundError(f"sequence folder not found: {self.root}")
         for sub in ("rgb", "sparse"):
             if not (self.root / sub).is_dir():
-                raise FileNotFoundError(f"{self.root}: missing folder {sub}/ (a sequence folder holds rgb/, sparse/, intrinsics.txt)")
+                raise FileNotFoundError(f"{self.root}: missing folder {sub}/ "
+                                        "(a sequence folder holds rgb/, sparse/, intrinsics.txt)")
         self._rgb = _stems(self.root / "rgb", IMAGE_SUFFIXES)
         self._sparse = _stems(self.root / "sparse", (".png",))
         if not self._rgb:
             raise ValueError(f"{self.root}/rgb: no images (.png, .jpg)")
         if set(self._rgb) != set(self._sparse):
-            raise ValueError(f"{self.root}: stems differ between rgb/ and sparse/: " + _stem_mismatch("rgb", self._rgb, "sparse", self._sparse))
+            raise ValueError(f"{self.root}: stems differ between rgb/ and sparse/: "
+                             + _stem_mismatch("rgb", self._rgb, "sparse", self._sparse))
         self._gt = None
         if (self.root / "gt").is_dir():
             self._gt = _stems(self.root / "gt", (".png",))
             if set(self._gt) != set(self._rgb):
-                raise ValueError(f"{self.root}: stems differ between rgb/ and gt/: " + _stem_mismatch("rgb", self._rgb, "gt", self._gt))
+                raise ValueError(f"{self.root}: stems differ between rgb/ and gt/: "
+                                 + _stem_mismatch("rgb", self._rgb, "gt", self._gt))
         self.stems = sorted(self._rgb)
         first = read_rgb(self._rgb[self.stems[0]])
         self.image_size: tuple[int, int] = first.shape[:2]
@@ -335,7 +338,8 @@ class SequenceFolder:
         if (self.root / "poses.txt").is_file():
             self.timestamps, self.poses = read_tum_poses(self.root / "poses.txt")
             if len(self.poses) != len(self.stems):
-                raise ValueError(f"{self.root}/poses.txt has {len(self.poses)} poses but the sequence has {len(self.stems)} frames")
+                raise ValueError(f"{self.root}/poses.txt has {len(self.poses)} poses but the sequence has "
+                                 f"{len(self.stems)} frames")
 
     @property
     def has_gt(self) -> bool:
@@ -353,7 +357,8 @@ class SequenceFolder:
 
     def __repr__(self) -> str:
         h, w = self.image_size
-        return f"SequenceFolder({str(self.root)!r}, frames={len(self)}, size={w}x{h}, poses={self.poses is not None}, gt={self.has_gt})"
+        return (f"SequenceFolder({str(self.root)!r}, frames={len(self)}, size={w}x{h}, "
+                f"poses={self.poses is not None}, gt={self.has_gt})")
 
     def _check_size(self, arr: np.ndarray, path: Path) -> np.ndarray:
         if arr.shape[:2] != self.image_size:
@@ -418,7 +423,8 @@ class SequenceWriter:
             validate_intrinsics(self.K, image_size=self.image_size)
         for name, arr in (("rgb", rgb), ("sparse", sparse), ("gt", gt)):
             if arr is not None and np.asarray(arr).shape[:2] != self.image_size:
-                raise ValueError(f"{name}: shape {np.asarray(arr).shape} does not match the sequence size {self.image_size}")
+                raise ValueError(f"{name}: shape {np.asarray(arr).shape} does not match the sequence size "
+                                 f"{self.image_size}")
         if self._with_gt is None:
             self._with_gt = gt is not None
         if self._with_gt != (gt is not None):
@@ -442,7 +448,7 @@ class SequenceWriter:
             write_tum_poses(self.root / "poses.txt", np.stack(self._poses), np.array(self._timestamps))
         return self.root
 
-    def __enter__(self) -> "SequenceWriter":
+    def __enter__(self) -> SequenceWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -450,7 +456,8 @@ class SequenceWriter:
             self.close()
 
 
-def write_sequence(root: str | os.PathLike, K: np.ndarray, rgbs, sparses, gts=None, poses=None, timestamps=None) -> Path:
+def write_sequence(root: str | os.PathLike, K: np.ndarray, rgbs, sparses, gts=None, poses=None,
+                   timestamps=None) -> Path:
     """Write a whole sequence folder from lists of frames (see :class:`SequenceWriter`)."""
     n = len(rgbs)
     if len(sparses) != n or (gts is not None and len(gts) != n) or (poses is not None and len(poses) != n):

@@ -166,7 +166,7 @@ class PoseOptions:
                 raise ValueError(f"{name}: invalid value {getattr(self, name)!r} (see PoseOptions)")
 
     @classmethod
-    def make(cls, options: "PoseOptions | None" = None, **overrides) -> "PoseOptions":
+    def make(cls, options: PoseOptions | None = None, **overrides) -> PoseOptions:
         """``options`` (or the defaults) with ``overrides``; an unknown name is a ``ValueError``."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(overrides) - names)

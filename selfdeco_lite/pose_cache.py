@@ -77,6 +77,11 @@ def _write_cache_json(path: Path, data: dict) -> None:
         tmp.write_text(json.dumps(data, indent=1))
 
 
+def _save_cache(path: Path, header: dict, offsets: list[int], pairs: dict[str, dict], complete: bool) -> None:
+    records = sorted(pairs.values(), key=lambda p: (p["target"], p["offset"]))
+    _write_cache_json(path, {**header, "offsets": offsets, "complete": complete, "pairs": records})
+
+
 def _pair_record(est: PoseEstimate, stem_t: str, stem_s: str, offset: int) -> dict:
     return {"target": stem_t, "source": stem_s, "offset": int(offset), "ok": bool(est.ok),
             "T_s_t": None if est.T_s_t is None else est.T_s_t.tolist(), "n_matches": est.n_matches,
@@ -147,9 +152,6 @@ def precompute_poses(data_root: str | os.PathLike, method: str = kp.DEFAULT_METH
         todo = [(t, o) for t in range(len(seq)) for o in offs
                 if 0 <= t + o < len(seq) and _pair_key(seq.stems[t], o) not in pairs]
 
-        def save(complete: bool) -> None:
-            records = sorted(pairs.values(), key=lambda p: (p["target"], p["offset"]))
-            _write_cache_json(path, {**header, "offsets": all_offsets, "complete": complete, "pairs": records})
 
         feats: dict[int, kp.Features] = {}
         frames: dict[int, object] = {}
@@ -167,9 +169,9 @@ def precompute_poses(data_root: str | os.PathLike, method: str = kp.DEFAULT_METH
                 feats.pop(i)
                 frames.pop(i)
             if (k + 1) % save_every == 0:
-                save(complete=False)
+                _save_cache(path, header, all_offsets, pairs, complete=False)
         bar.close()
-        save(complete=True)
+        _save_cache(path, header, all_offsets, pairs, complete=True)
         written.append(path)
     return written
 
@@ -223,8 +225,8 @@ def read_pose_cache(seq_dir: str | os.PathLike, method: str = kp.DEFAULT_METHOD,
                                 f"`python -m selfdeco_lite poses {Path(seq_dir).parent} --method {method}`")
     data = _load_cache_json(path)
     if check_fingerprint and data["fingerprint"] != sequence_fingerprint(seq_dir):
-        raise ValueError(f"{path}: stale pose cache: the frames or intrinsics of {seq_dir} changed since it was written; "
-                         "recompute it with `python -m selfdeco_lite poses ... --overwrite`")
+        raise ValueError(f"{path}: stale pose cache: the frames or intrinsics of {seq_dir} changed since it "
+                         "was written; recompute it with `python -m selfdeco_lite poses ... --overwrite`")
     offs = tuple(data["offsets"]) if offsets is None else _check_offsets(offsets)
     missing = sorted(set(offs) - set(data["offsets"]))
     if missing:

@@ -33,24 +33,22 @@ import json
 import math
 import os
 import random
-import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 
 from . import io
 from .data import AugmentConfig, SequenceDataset, collate
 from .model import RESNET_BLOCKS, VARIANTS
 from .utils import moved_names, progress_enabled
 
-__all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "DistEnv", "Trainer", "NonFiniteLossError", "EpochSampler", "load_config", "train",
-           "load_checkpoint", "build_model"]
+__all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "DistEnv", "Trainer", "NonFiniteLossError",
+           "EpochSampler", "load_config", "train", "load_checkpoint", "build_model"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -86,9 +84,11 @@ class TrainConfig:
     init_depth: float | None = _f(None, "start the sigmoid output at this depth, metres (beyond the paper; none: "
                                   "the sigmoid midpoint); with a prior: its free output, outside the fill's hull")
     full_res: bool = _f(True, "the decoder's full-resolution skip (Ma et al. 2019)")
-    pac_in_encoder: bool = _f(True, "2es-1dp: PACs inside the depth encoder (the paper), else on the decoder's skips only")
+    pac_in_encoder: bool = _f(True, "2es-1dp: PACs inside the depth encoder (the paper), else on the decoder's "
+                              "skips only")
     prior: str | None = _f(None, "beyond the paper: correct a classical fill of the sparse input (linear, nearest) "
-                           "instead of predicting depth from scratch; none: the paper's network", choices=("linear", "nearest"))
+                           "instead of predicting depth from scratch; none: the paper's network",
+                           choices=("linear", "nearest"))
     prior_bound: float = _f(1.0, "with a prior: the largest log-factor of the correction (exp(b) times the fill)")
     prior_reach: float = _f(0.15, "with a prior: outside the hull of the points the fill is trusted up to this "
                             "fraction of the image diagonal from the nearest point, fading linearly")
@@ -158,8 +158,8 @@ class TrainConfig:
 
 
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
-                        lr_halve_every=400, prior="linear", outside_bound=3.0, prior_reach=0.0, holdout=None, lambda_d=1e-3,
-                        offsets=(-1, 1), log_every=10)
+                        lr_halve_every=400, prior="linear", outside_bound=3.0, prior_reach=0.0, holdout=None,
+                        lambda_d=1e-3, offsets=(-1, 1), log_every=10)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
@@ -197,7 +197,8 @@ def upgrade_config(values: dict) -> dict:
     out = dict(values)
     version = int(out.get("config_version", 1))
     if version > CONFIG_VERSION:
-        raise ValueError(f"config_version {version} is newer than this library's {CONFIG_VERSION}; update selfdeco_lite")
+        raise ValueError(f"config_version {version} is newer than this library's {CONFIG_VERSION}; "
+                         "update selfdeco_lite")
     if version == 1:
         for key in ("size", "crop"):
             if out.get(key) is not None:
@@ -396,7 +397,8 @@ class Trainer:
         augment = AugmentConfig(holdout=cfg.holdout) if cfg.augment else None
         self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                                        pnp_method=cfg.pnp_method, augment=augment,
-                                       with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior, prior_reach=cfg.prior_reach)
+                                       with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior,
+                                       prior_reach=cfg.prior_reach)
         self.val_dataset = None
         if cfg.val_data:
             self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size,
@@ -506,7 +508,8 @@ class Trainer:
             raise NonFiniteLossError(
                 f"non-finite loss {loss.item()} at step {self.step} (parts: "
                 + ", ".join(f"{k}={float(v):.4g}" for k, v in parts.items())
-                + f"); the last good checkpoint {self.checkpoint_path} is intact. Lower the learning rate or check the data.")
+                + f"); the last good checkpoint {self.checkpoint_path} is intact. "
+                  "Lower the learning rate or check the data.")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

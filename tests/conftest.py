@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
-import numpy as np
 import pytest
 import torch
+from helpers import tiny_frames, tiny_K, tiny_poses
 
 from selfdeco_lite import io
 
@@ -25,32 +25,16 @@ def shared_dir() -> Path:
     return SHARED
 
 
-def tiny_K(height: int = 12, width: int = 16) -> np.ndarray:
-    """A pinhole K with fx != fy and an off-centre principal point, valid for (height, width)."""
-    return np.array([[20.0, 0.0, width / 2 - 0.7], [0.0, 18.0, height / 2 + 0.3], [0.0, 0.0, 1.0]])
+@pytest.fixture(scope="session")
+def synthetic_rooms(tmp_path_factory) -> Path:
+    """Two synthetic rooms (5 frames each, 64x48, seeds 0 and 1) written once per test session: a folder of
+    sequence folders with rgb/, sparse/, gt/, poses.txt and intrinsics.txt. Tests must not write into it
+    (copy it first: training runs, pose caches)."""
+    from selfdeco_lite import synthetic
 
-
-def tiny_poses(n: int, seed: int = 0) -> np.ndarray:
-    """(n, 4, 4) random rigid camera-to-world poses (QR rotations with det +1)."""
-    rng = np.random.default_rng(seed)
-    out = np.tile(np.eye(4), (n, 1, 1))
-    for i in range(n):
-        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-        q = q * np.sign(np.diag(r))
-        if np.linalg.det(q) < 0:
-            q[:, 0] = -q[:, 0]
-        out[i, :3, :3] = q
-        out[i, :3, 3] = rng.normal(size=3)
-    return out
-
-
-def tiny_frames(n: int, height: int, width: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """Random rgb (n,H,W,3) uint8, sparse (n,H,W) with ~30 % valid pixels and dense gt, in metres."""
-    rng = np.random.default_rng(seed)
-    gt = rng.uniform(0.5, 80.0, size=(n, height, width)).astype(np.float32)
-    sparse = np.where(rng.random((n, height, width)) < 0.3, gt, 0.0).astype(np.float32)
-    rgb = rng.integers(0, 256, size=(n, height, width, 3), dtype=np.uint8)
-    return {"rgb": rgb, "sparse": sparse, "gt": gt}
+    root = tmp_path_factory.mktemp("synthetic_rooms")
+    synthetic.write_synthetic_dataset(root, 2, frames=5, width=64, height=48)
+    return root
 
 
 @pytest.fixture

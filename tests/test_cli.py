@@ -26,10 +26,9 @@ TINY = ["--size", "64x48", "--batch-size", "2", "--encoder", "resnet18", "--widt
 
 
 @pytest.fixture(scope="module")
-def data_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("cli_data")
-    assert main(["synth", str(root), "--sequences", "2", "--frames", "5", "--size", "64x48"]) == 0
-    return root
+def data_root(synthetic_rooms) -> Path:
+    """The session's two synthetic rooms (conftest), read only."""
+    return synthetic_rooms
 
 
 @pytest.fixture(scope="module")
@@ -41,10 +40,13 @@ def run(data_root, tmp_path_factory) -> Path:
 
 
 def test_synth_writes_sequence_folders(data_root, tmp_path, capsys):
-    seqs = io.find_sequences(data_root)
+    assert main(["synth", str(tmp_path / "two"), "--sequences", "2", "--frames", "5", "--size", "64x48"]) == 0
+    seqs = io.find_sequences(tmp_path / "two")
     assert [p.name for p in seqs] == ["seq_000", "seq_001"]
     seq = io.read_sequence(seqs[1])
     assert len(seq) == 5 and seq.image_size == (48, 64) and seq.has_gt and seq.poses is not None
+    # the command writes what the library writes (the session fixture comes from the library)
+    assert (seqs[1] / "rgb" / "000004.png").read_bytes() == (data_root / "seq_001" / "rgb" / "000004.png").read_bytes()
     assert main(["synth", str(tmp_path / "one"), "--frames", "2", "--size", "32x24", "--static"]) == 0
     assert "wrote" in capsys.readouterr().out
     assert io.read_sequence(tmp_path / "one").image_size == (24, 32)

@@ -85,7 +85,8 @@ def test_transformed_batch_still_warps_with_gt(static_root, reference_error, cas
             assert item["sources"].shape == (2, 3, h, w) and item["gt"].shape == item["sparse"].shape == (1, h, w)
             for err, err0 in warp_errors(item):
                 assert err < 0.4 * err0, f"{case}: warp error {err:.4f} vs unwarped {err0:.4f}"
-                assert err < TOL * reference_error, f"{case}: warp error {err:.4f} vs {reference_error:.4f} untransformed"
+                assert err < TOL * reference_error, (f"{case}: warp error {err:.4f} vs {reference_error:.4f} "
+                                                     "untransformed")
         if "augment" not in CASES[case]:
             break
 
@@ -119,7 +120,7 @@ def test_horizontal_flip_mirrors_everything_and_keeps_geometry(static_root, refe
     # Controls (the check above has teeth): the mirrored images with the un-mirrored pose or K do not warp.
     for err, err0 in warp_errors(a, T=b["T_s_t"]):
         assert err > 0.8 * err0
-    for err, err0 in warp_errors(a, K=b["K"]):
+    for err, _err0 in warp_errors(a, K=b["K"]):
         assert err > TOL * reference_error
 
 

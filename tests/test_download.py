@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from selfdeco_lite.datasets import download as dl
 from selfdeco_lite import io
+from selfdeco_lite.datasets import download as dl
 
 PAYLOAD = bytes(range(256)) * 400  # 102400 bytes
 
@@ -308,10 +308,10 @@ def _zip_tree(path: Path, root: Path) -> None:
 
 
 def test_prepare_kitti_from_a_file_mirror(tmp_path, capsys):
-    from test_real_data import DRIVE, _write_kitti_drive, _write_selection
+    from helpers import DRIVE, write_kitti_drive, write_selection
 
     staging, mirror, root = tmp_path / "staging", tmp_path / "mirror", tmp_path / "kitti"
-    raw, dep, truth = _write_kitti_drive(staging, ids_depth=[5, 6, 7], ids_rgb=range(13))
+    raw, dep, truth = write_kitti_drive(staging, ids_depth=[5, 6, 7], ids_rgb=range(13))
     for name, sub in (("data_depth_annotated.zip", "groundtruth"), ("data_depth_velodyne.zip", "velodyne_raw")):
         part = tmp_path / f"only_{sub}"
         for f in dep.rglob(f"proj_depth/{sub}/**/*.png"):
@@ -338,7 +338,7 @@ def test_prepare_kitti_from_a_file_mirror(tmp_path, capsys):
     np.testing.assert_array_equal(seq.frame(0).rgb, truth[5]["rgb"])
     assert "1 train and 0 val drives" in capsys.readouterr().out
 
-    _write_selection(tmp_path / "sel", [(DRIVE, 5, "image_02"), (DRIVE, 6, "image_02")])
+    write_selection(tmp_path / "sel", [(DRIVE, 5, "image_02"), (DRIVE, 6, "image_02")])
     _zip_tree(mirror / "data_depth_selection.zip", tmp_path / "sel")
     rc = kitti.main(["--root", str(root), "--what", "selection", "--mirror", mirror.as_uri(), "--yes", "--quiet"])
     assert rc == 1  # only 2 of the official 1000 frames
@@ -346,12 +346,12 @@ def test_prepare_kitti_from_a_file_mirror(tmp_path, capsys):
 
 
 def test_prepare_nyuv2_from_a_file_mirror(tmp_path, capsys):
-    from test_real_data import _mat5, _nyu_frame, _write_h5, _write_official_layout
+    from helpers import mat5_bytes, nyu_frame, write_h5, write_official_layout
 
     mirror, root = tmp_path / "mirror", tmp_path / "nyu"
     mirror.mkdir()
-    _write_official_layout(mirror / "nyu_depth_v2_labeled.mat", n=3)
-    (mirror / "splits.mat").write_bytes(_mat5({"trainNdxs": (np.array([[1.0], [2.0]]), "uint8"),
+    write_official_layout(mirror / "nyu_depth_v2_labeled.mat", n=3)
+    (mirror / "splits.mat").write_bytes(mat5_bytes({"trainNdxs": (np.array([[1.0], [2.0]]), "uint8"),
                                                "testNdxs": (np.array([[3.0]]), "uint8")}))
     nyu = _script("prepare_nyuv2")
     assert nyu.main(["--root", str(root), "--mirror", mirror.as_uri(), "--yes", "--quiet"]) == 1
@@ -361,7 +361,7 @@ def test_prepare_nyuv2_from_a_file_mirror(tmp_path, capsys):
 
     staging = tmp_path / "staging"
     for i in range(2):
-        _write_h5(staging / "nyudepthv2" / "train" / "bedroom_0001" / f"{i + 1:05d}.h5", *_nyu_frame(i))
+        write_h5(staging / "nyudepthv2" / "train" / "bedroom_0001" / f"{i + 1:05d}.h5", *nyu_frame(i))
     (staging / "nyudepthv2" / "val" / "official").mkdir(parents=True)
     for i in range(654):
         (staging / "nyudepthv2" / "val" / "official" / f"{i + 1:05d}.h5").write_bytes(b"")

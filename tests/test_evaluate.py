@@ -5,18 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
-import types
 
 import numpy as np
 import pytest
 import torch
+from helpers import DRIVE, nyu_frame, write_official_layout, write_selection
 
-from selfdeco_lite import evaluate as ev
 from selfdeco_lite import cli, io, metrics, predict
-from selfdeco_lite.datasets import kitti, mat5, nyuv2
-
-from test_real_data import DRIVE, _nyu_frame, _write_official_layout, _write_selection
+from selfdeco_lite import evaluate as ev
+from selfdeco_lite.datasets import kitti, nyuv2
 
 
 class Recorder:
@@ -119,7 +116,7 @@ def test_evaluate_folder_needs_gt(make_sequence):
 @pytest.fixture
 def nyu(tmp_path):
     mat = tmp_path / "nyu_depth_v2_labeled.mat"
-    frames = _write_official_layout(mat, n=3)
+    frames = write_official_layout(mat, n=3)
     (tmp_path / "test.txt").write_text("1 3\n")  # 1-based: images 0 and 2
     return mat, tmp_path / "test.txt", frames
 
@@ -133,7 +130,7 @@ def test_evaluate_nyuv2_protocol(nyu):
     for shape, sparse, K in rec.calls:
         assert shape == (228, 304, 3) and sparse.shape == (228, 304)
         assert int((sparse > 0).sum()) == 200  # exactly N samples
-        _, _, K_want = nyuv2.nyuv2_protocol(*_nyu_frame(0), nyuv2.NYU_K)
+        _, _, K_want = nyuv2.nyuv2_protocol(*nyu_frame(0), nyuv2.NYU_K)
         np.testing.assert_allclose(K, K_want)
     # constant 5 m against the protocol's gt, by hand
     _, gt, _ = nyuv2.nyuv2_protocol(*frames[2], nyuv2.NYU_K)
@@ -173,7 +170,7 @@ def test_evaluate_nyuv2_baselines(nyu):
 
 def test_evaluate_kitti_devkit_steps(tmp_path):
     keys = [(DRIVE, 5, "image_02"), (DRIVE, 6, "image_02")]
-    _write_selection(tmp_path, keys)
+    write_selection(tmp_path, keys)
     gts = [io.read_depth_png(tmp_path / "depth_selection" / "val_selection_cropped" / "groundtruth_depth" /
                              kitti.kitti_selection_filename(*k, "groundtruth_depth")) for k in keys]
 
@@ -211,11 +208,13 @@ def test_real_kitti_frame_through_the_protocol(shared_dir, tmp_path):
     crop = (slice(23, None), slice(13, 13 + 1216))
     io.write_rgb(sel / "image" / kitti.kitti_selection_filename(DRIVE, 5, "image_02", "image"),
                  io.read_rgb(src / "test_image.png")[crop])
-    for kind, name in (("velodyne_raw", "velodyne_raw_image_02.png"), ("groundtruth_depth", "groundtruth_image_02.png")):
+    for kind, name in (("velodyne_raw", "velodyne_raw_image_02.png"),
+                       ("groundtruth_depth", "groundtruth_image_02.png")):
         io.write_depth_png(sel / kind / kitti.kitti_selection_filename(DRIVE, 5, "image_02", kind),
                            io.read_depth_png(src / name)[crop])
     (sel / "intrinsics").mkdir()
-    shutil.copy(src / "intrinsics.txt", sel / "intrinsics" / kitti.kitti_selection_filename(DRIVE, 5, "image_02", "intrinsics"))
+    shutil.copy(src / "intrinsics.txt",
+                sel / "intrinsics" / kitti.kitti_selection_filename(DRIVE, 5, "image_02", "intrinsics"))
     res = {b: ev.evaluate_kitti(tmp_path, ev.make_predictor(baseline=b), progress=False) for b in ("nn", "ipbasic")}
     print()
     print(ev.format_table(list(res.values())))

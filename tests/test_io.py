@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_frames, tiny_K, tiny_poses
 
-from conftest import tiny_frames, tiny_K, tiny_poses
 from selfdeco_lite import geometry, io
 from selfdeco_lite.datasets import kitti
 
@@ -108,7 +108,8 @@ def test_read_rgb_errors(tmp_path):
         io.read_rgb(tmp_path / "d16.png")
 
 
-@pytest.mark.parametrize("bad", [np.zeros((4, 4), np.uint8), np.zeros((4, 4, 3), np.float32), np.zeros((4, 4, 4), np.uint8)])
+@pytest.mark.parametrize("bad", [np.zeros((4, 4), np.uint8), np.zeros((4, 4, 3), np.float32),
+                                 np.zeros((4, 4, 4), np.uint8)])
 def test_write_rgb_errors(tmp_path, bad):
     with pytest.raises(ValueError, match=r"rgb: expected an \(H, W, 3\) uint8 RGB image"):
         io.write_rgb(tmp_path / "x.png", bad)
@@ -125,7 +126,9 @@ def test_intrinsics_round_trip(tmp_path):
     assert back.dtype == np.float64
     np.testing.assert_array_equal(back, K)
     rng = np.random.default_rng(0)
-    K2 = np.array([[rng.uniform(50, 900), 0.0, rng.uniform(0, 100)], [0.0, rng.uniform(50, 900), rng.uniform(0, 100)], [0, 0, 1]])
+    K2 = np.array([[rng.uniform(50, 900), 0.0, rng.uniform(0, 100)],
+                   [0.0, rng.uniform(50, 900), rng.uniform(0, 100)],
+                   [0, 0, 1]])
     io.write_intrinsics(tmp_path / "K2.txt", K2)
     np.testing.assert_allclose(io.read_intrinsics(tmp_path / "K2.txt"), K2, rtol=1e-9)
 
@@ -263,7 +266,8 @@ def test_write_sequence_read_sequence_round_trip(tmp_path):
         assert fr.index == i and fr.stem == f"{i:06d}"
         assert fr.rgb.dtype == np.uint8 and fr.sparse.dtype == np.float32 and fr.gt.dtype == np.float32
         np.testing.assert_array_equal(fr.rgb, f["rgb"][i])
-        np.testing.assert_array_equal(fr.sparse, (np.round(f["sparse"][i].astype(np.float64) * 256) / 256).astype(np.float32))
+        np.testing.assert_array_equal(fr.sparse,
+                                      (np.round(f["sparse"][i].astype(np.float64) * 256) / 256).astype(np.float32))
         np.testing.assert_allclose(fr.gt, f["gt"][i], atol=0.5 / 256 + 1e-6)
         np.testing.assert_array_equal(seq.pose(i), seq.poses[i])
     np.testing.assert_array_equal(seq.frame(-1).rgb, f["rgb"][-1])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import json
 import subprocess
@@ -55,7 +54,8 @@ def _scene_points(rng: np.random.Generator, n: int, K: np.ndarray, w: int = 160,
 def _gt_pairs(seq, offsets=(-1, 1)):
     """(t, s, T_s_t_gt) for every pair of a SyntheticSequence: T_s_t = inv(T_w_s) @ T_w_t."""
     n = len(seq.rgb)
-    return [(t, t + o, np.linalg.inv(seq.poses[t + o]) @ seq.poses[t]) for t in range(n) for o in offsets if 0 <= t + o < n]
+    return [(t, t + o, np.linalg.inv(seq.poses[t + o]) @ seq.poses[t])
+            for t in range(n) for o in offsets if 0 <= t + o < n]
 
 
 @pytest.fixture(scope="module")
@@ -367,6 +367,7 @@ def test_estimate_pose_validation(sequences):
 # ----------------------------------------------------------------------------- the issue's target
 
 
+@pytest.mark.slow
 def test_xfeat_pnp_on_synthetic_sequences_meets_target(sequences, xfeat_features):
     """XFeat + PnP succeeds on >= 95 % of adjacent pairs with median errors <= 0.5 deg and <= 2 cm."""
     ests, gts, ceiling = [], [], []
@@ -517,6 +518,7 @@ def _kitti_tiny(scale: float = 0.5):
     return rgbs, sparses, sd.geometry.resize_intrinsics(K, (h, w), (H, W)), poses
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not KITTI_TINY.is_dir(), reason=f"needs ../shared/data/kitti_tiny ({KITTI_TINY} not found)")
 def test_xfeat_pnp_recovers_kitti_tiny_poses():
     rgbs, sparses, K, T_w = _kitti_tiny(0.5)

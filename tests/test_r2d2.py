@@ -88,6 +88,7 @@ def _kitti_pair(scale=0.5):
     return [cv2.resize(im, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA) for im in imgs]
 
 
+@pytest.mark.slow
 @needs_weights
 @pytest.mark.skipif(not KITTI_DC.is_dir(), reason=f"needs {KITTI_DC} (../shared)")
 def test_keypoints_on_a_real_rectified_stereo_pair():
@@ -109,6 +110,7 @@ def test_keypoints_on_a_real_rectified_stereo_pair():
     assert len(m) >= 150 and good.mean() > 0.85, (len(m), good.mean())
 
 
+@pytest.mark.slow
 @needs_weights
 def test_multiscale_and_subpixel_options():
     img = sd.synthetic.generate_sequence(frames=1, seed=0, width=320, height=240).rgb[0]

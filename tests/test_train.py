@@ -20,15 +20,14 @@ import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import predict, synthetic, train
+from selfdeco_lite import predict, train
 from selfdeco_lite.train import EpochSampler, NonFiniteLossError, Trainer, load_checkpoint, load_config
 
 
 @pytest.fixture(scope="module")
-def data_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("train_data")
-    synthetic.write_synthetic_dataset(root, 2, frames=5, width=64, height=48)
-    return root
+def data_root(synthetic_rooms) -> Path:
+    """The session's two synthetic rooms (conftest), read only."""
+    return synthetic_rooms
 
 
 def make_cfg(data_root: Path, out: Path, steps: int, **kw) -> train.TrainConfig:
@@ -296,6 +295,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_hold_identical_weights(data_root, tmp_path):
     torchrun = Path(sys.executable).parent / "torchrun"
     if not torchrun.is_file():

@@ -29,9 +29,9 @@ import time
 import urllib.error
 import urllib.request
 import zipfile
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable, Iterator, Sequence
 
 from ..utils import file_digest, progress_bar, renamed_kwargs
 
@@ -327,13 +327,15 @@ def check_member_names(members: Sequence[tuple[str, str, str | None]]) -> None:
             raise ValueError(f"unsafe archive member {name!r}: '..' in the path (path traversal)")
         for i in range(1, len(parts)):
             if "/".join(parts[:i]) in links:
-                raise ValueError(f"unsafe archive member {name!r}: its path goes through the link {'/'.join(parts[:i])!r}")
+                raise ValueError(f"unsafe archive member {name!r}: its path goes through the link "
+                                 f"{'/'.join(parts[:i])!r}")
         if kind == "symlink":
             if not target or _is_absolute(target):
                 raise ValueError(f"unsafe archive member {name!r}: symbolic link to the absolute path {target!r}")
             resolved = posixpath.normpath(posixpath.join(posixpath.dirname("/".join(parts)), target.replace("\\", "/")))
             if resolved == ".." or resolved.startswith("../"):
-                raise ValueError(f"unsafe archive member {name!r}: symbolic link {target!r} points outside the target folder")
+                raise ValueError(f"unsafe archive member {name!r}: symbolic link {target!r} points outside "
+                                 "the target folder")
             links.add("/".join(parts))
         elif kind == "hardlink":
             if not target or _is_absolute(target) or ".." in _parts(target):

@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import json
-import struct
-import zlib
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from helpers import (
+    DRIVE,
+    mat5_bytes,
+    nyu_frame,
+    write_h5,
+    write_kitti_drive,
+    write_official_layout,
+    write_selection,
+)
 
 from selfdeco_lite import io
 from selfdeco_lite.datasets import kitti, mat5, nyuv2
@@ -18,28 +25,10 @@ from selfdeco_lite.geometry import crop_intrinsics, resize_intrinsics
 H, W = 480, 640
 
 
-def _nyu_frame(i: int) -> tuple[np.ndarray, np.ndarray]:
-    """Non-symmetric content: a transposition or channel mix-up changes every value."""
-    r, c = np.mgrid[:H, :W]
-    rgb = np.stack([(r * 7 + c * 3 + ch * 50 + 11 * i) % 256 for ch in range(3)], axis=-1).astype(np.uint8)
-    depth = (1.0 + 3.0 * r / H + 5.0 * c / W + 0.5 * i).astype(np.float32)
-    return rgb, depth
-
-
-def _write_official_layout(path: Path, n: int = 3, depth_dtype=np.float32) -> list[tuple[np.ndarray, np.ndarray]]:
-    """What MATLAB -v7.3 writes for images (480x640x3xN) and depths (480x640xN): axes reversed in HDF5."""
-    frames = [_nyu_frame(i) for i in range(n)]
-    with h5py.File(path, "w") as f:
-        f["images"] = np.stack([rgb.transpose(2, 1, 0) for rgb, _ in frames])  # (N, 3, 640, 480)
-        f["depths"] = np.stack([d.T for _, d in frames]).astype(depth_dtype)  # (N, 640, 480)
-        f["labels"] = np.zeros((n, W, H), np.uint16)
-    return frames
-
-
 @pytest.fixture
 def nyu_mat(tmp_path) -> tuple[Path, list]:
     p = tmp_path / "nyu_depth_v2_labeled.mat"
-    return p, _write_official_layout(p)
+    return p, write_official_layout(p)
 
 
 def test_read_nyuv2_labeled_undoes_matlab_axes(nyu_mat):
@@ -70,7 +59,7 @@ def test_read_nyuv2_labeled_indices_and_errors(nyu_mat, tmp_path):
     with pytest.raises(FileNotFoundError):
         list(nyuv2.read_nyuv2_labeled(tmp_path / "missing.mat"))
     v5 = tmp_path / "v5.mat"
-    v5.write_bytes(_mat5({"x": (np.ones((1, 1)), 9)}))
+    v5.write_bytes(mat5_bytes({"x": (np.ones((1, 1)), 9)}))
     with pytest.raises(ValueError, match="v5"):
         list(nyuv2.read_nyuv2_labeled(v5))
     wrong = tmp_path / "wrong.mat"
@@ -83,14 +72,14 @@ def test_read_nyuv2_labeled_indices_and_errors(nyu_mat, tmp_path):
 
 def test_float64_depths_are_read_as_float32(tmp_path):
     p = tmp_path / "d64.mat"
-    frames = _write_official_layout(p, n=1, depth_dtype=np.float64)
+    frames = write_official_layout(p, n=1, depth_dtype=np.float64)
     (o,) = nyuv2.read_nyuv2_labeled(p)
     assert o["depth"].dtype == np.float32
     np.testing.assert_allclose(o["depth"], frames[0][1], rtol=1e-6)
 
 
 def test_write_nyuv2_labeled_matches_the_official_layout(tmp_path):
-    frames = [_nyu_frame(i) for i in range(2)]
+    frames = [nyu_frame(i) for i in range(2)]
     p = nyuv2.write_nyuv2_labeled(tmp_path / "tiny.mat", [f[0] for f in frames], [f[1] for f in frames])
     head = p.read_bytes()[:128]
     assert head.startswith(b"MATLAB 7.3 MAT-file") and head[126:128] == b"IM"
@@ -103,51 +92,13 @@ def test_write_nyuv2_labeled_matches_the_official_layout(tmp_path):
 
 # ----------------------------------------------------------------------------- MATLAB v5, written byte by byte
 
-MI = {"int8": 1, "uint8": 2, "int16": 3, "uint16": 4, "int32": 5, "uint32": 6, "single": 7, "double": 9}
-MX_DOUBLE, MX_CHAR = 6, 4
-
-
-def _el(mtype: int, data: bytes, e: str) -> bytes:
-    """A data element: the 4-byte small format when it fits, else an 8-byte tag + data padded to 8."""
-    if len(data) <= 4:
-        return struct.pack(e + "I", (len(data) << 16) | mtype) + data.ljust(4, b"\0")
-    return struct.pack(e + "II", mtype, len(data)) + data + b"\0" * ((-len(data)) % 8)
-
-
-def _matrix(name: str, arr: np.ndarray, mx_class: int, stored: str, e: str) -> bytes:
-    flags = _el(MI["uint32"], struct.pack(e + "II", mx_class, 0), e)
-    dims = _el(MI["int32"], struct.pack(e + f"{arr.ndim}i", *arr.shape), e)
-    nm = _el(MI["int8"], name.encode(), e)
-    dt = np.dtype({"double": "f8", "uint8": "u1", "uint16": "u2", "int32": "i4"}[stored]).newbyteorder(e)
-    real = _el(MI[stored], np.asarray(arr).ravel(order="F").astype(dt).tobytes(), e)
-    body = flags + dims + nm + real
-    return struct.pack(e + "II", 14, len(body)) + body
-
-
-def _mat5(variables: dict, compress: bool = False, e: str = "<") -> bytes:
-    """A MATLAB level-5 MAT-file: 116-byte text, 8-byte subsystem offset, version 0x0100, endian 'MI'."""
-    text = b"MATLAB 5.0 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024"
-    out = text.ljust(116, b" ") + b"\0" * 8 + struct.pack(e + "H", 0x0100) + struct.pack(e + "H", 0x4D49)
-    for name, (arr, stored) in variables.items():
-        stored = {9: "double", 2: "uint8", 4: "uint16", 5: "int32"}.get(stored, stored)
-        if stored == "char":  # a char array: class mxCHAR, UTF-16 code units stored as uint16
-            el = _matrix(name, np.frombuffer(arr.encode("utf-16-le"), "<u2")[None, :], MX_CHAR, "uint16", e)
-        else:
-            el = _matrix(name, np.atleast_2d(arr), MX_DOUBLE, stored, e)
-        if compress:
-            z = zlib.compress(el)
-            el = struct.pack(e + "II", 15, len(z)) + z  # no padding after compressed elements
-        out += el
-    return out
-
-
 @pytest.mark.parametrize("compress", [False, True])
 @pytest.mark.parametrize("endian", ["<", ">"])
 def test_read_mat5_numeric_arrays(tmp_path, compress, endian):
     m = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]])  # column-major on disk: 1 4 2 5 3 6.5
     test_idx = np.array([[3], [1], [300], [7]], dtype=float)  # double class stored compactly as uint16
     p = tmp_path / "v.mat"
-    p.write_bytes(_mat5({"M": (m, "double"), "note": ("hi there", "char"), "testNdxs": (test_idx, "uint16"),
+    p.write_bytes(mat5_bytes({"M": (m, "double"), "note": ("hi there", "char"), "testNdxs": (test_idx, "uint16"),
                          "s": (np.array([[-2]]), "int32")}, compress=compress, e=endian))
     got = mat5.read_mat5(p)
     assert sorted(got) == ["M", "s", "testNdxs"]  # the char array is skipped
@@ -168,7 +119,7 @@ def test_read_mat5_rejects_other_files(tmp_path):
     with pytest.raises(ValueError, match="h5py"):
         mat5.read_mat5(h)
     t = tmp_path / "t.mat"
-    t.write_bytes(_mat5({"M": (np.arange(20.0), "double")})[:-16])
+    t.write_bytes(mat5_bytes({"M": (np.arange(20.0), "double")})[:-16])
     with pytest.raises(ValueError, match="truncated"):
         mat5.read_mat5(t)
 
@@ -177,7 +128,7 @@ def test_read_nyuv2_split_mat_and_text(tmp_path):
     test_1b = np.array([[2], [5], [1]], dtype=float)
     train_1b = np.array([[3], [4]], dtype=float)
     p = tmp_path / "splits.mat"
-    p.write_bytes(_mat5({"trainNdxs": (train_1b, "uint8"), "testNdxs": (test_1b, "uint8")}, compress=True))
+    p.write_bytes(mat5_bytes({"trainNdxs": (train_1b, "uint8"), "testNdxs": (test_1b, "uint8")}, compress=True))
     s = nyuv2.read_nyuv2_split(p)
     np.testing.assert_array_equal(s["test"], [1, 4, 0])  # 1-based -> 0-based
     np.testing.assert_array_equal(s["train"], [2, 3])
@@ -188,7 +139,7 @@ def test_read_nyuv2_split_mat_and_text(tmp_path):
         t.write_text(bad)
         with pytest.raises(ValueError):
             nyuv2.read_nyuv2_split(t)
-    p.write_bytes(_mat5({"trainNdxs": (train_1b, "uint8")}))
+    p.write_bytes(mat5_bytes({"trainNdxs": (train_1b, "uint8")}))
     with pytest.raises(ValueError, match="testNdxs"):
         nyuv2.read_nyuv2_split(p)
 
@@ -197,7 +148,7 @@ def test_read_nyuv2_split_mat_and_text(tmp_path):
 
 
 def test_nyuv2_protocol_crop_geometry():
-    rgb, _ = _nyu_frame(0)
+    rgb, _ = nyu_frame(0)
     r, c = np.mgrid[:H, :W]
     depth = (1000.0 * r + c).astype(np.float32) / 1000.0  # encodes the source pixel
     rgb2, d2, K2 = nyuv2.nyuv2_protocol(rgb, depth, nyuv2.NYU_K, size="crop")
@@ -206,7 +157,9 @@ def test_nyuv2_protocol_crop_geometry():
     y, x = np.mgrid[:228, :304]
     np.testing.assert_allclose(d2, depth[2 * (y + 6), 2 * (x + 8)])
     fx, fy, cx, cy = nyuv2.NYU_K[0, 0], nyuv2.NYU_K[1, 1], nyuv2.NYU_K[0, 2], nyuv2.NYU_K[1, 2]
-    np.testing.assert_allclose(K2, [[fx / 2, 0, (cx + 0.5) / 2 - 0.5 - 8], [0, fy / 2, (cy + 0.5) / 2 - 0.5 - 6], [0, 0, 1]])
+    np.testing.assert_allclose(K2, [[fx / 2, 0, (cx + 0.5) / 2 - 0.5 - 8],
+                                    [0, fy / 2, (cy + 0.5) / 2 - 0.5 - 6],
+                                    [0, 0, 1]])
     np.testing.assert_allclose(K2, crop_intrinsics(resize_intrinsics(nyuv2.NYU_K, (H, W), (240, 320)), 6, 8))
     # colour is a 2x2 box average
     np.testing.assert_allclose(rgb2[0, 0], rgb[12:14, 16:18].reshape(4, 3).mean(0), atol=1)
@@ -218,7 +171,7 @@ def test_nyuv2_protocol_crop_geometry():
 
 
 def test_sampler_exact_count_and_seeding():
-    _, depth = _nyu_frame(0)
+    _, depth = nyu_frame(0)
     from selfdeco_lite.geometry import sample_sparse
 
     a = sample_sparse(depth, 500, nyuv2.nyuv2_sample_seed(0, 7))
@@ -233,19 +186,12 @@ def test_sampler_exact_count_and_seeding():
 # ----------------------------------------------------------------------------- sparse-to-dense HDF5
 
 
-def _write_h5(path: Path, rgb: np.ndarray, depth: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
-        f["rgb"] = rgb.transpose(2, 0, 1)  # (3, H, W), as in Ma and Karaman's archive
-        f["depth"] = depth
-
-
 def test_convert_nyuv2_h5(tmp_path):
     src = tmp_path / "nyudepthv2"
-    frames = {name: [_nyu_frame(i + k) for i in range(3)] for k, name in enumerate(["kitchen_0001a", "office_0002"])}
+    frames = {name: [nyu_frame(i + k) for i in range(3)] for k, name in enumerate(["kitchen_0001a", "office_0002"])}
     for name, fr in frames.items():
         for i, (rgb, depth) in zip((2, 10, 1), fr):  # file names sort naturally as 1, 2, 10
-            _write_h5(src / "train" / name / f"{i}.h5", rgb, depth)
+            write_h5(src / "train" / name / f"{i}.h5", rgb, depth)
     out = tmp_path / "seq"
     import inspect
 
@@ -273,28 +219,6 @@ def test_convert_nyuv2_h5(tmp_path):
 
 # ----------------------------------------------------------------------------- KITTI val_selection_cropped
 
-DRIVE = "2011_09_26_drive_0002_sync"
-
-
-def _write_selection(root: Path, keys, h: int = 12, w: int = 20, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    sel = root / "depth_selection" / "val_selection_cropped"
-    truth = {}
-    for drive, frame, cam in keys:
-        rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
-        gt = np.where(rng.random((h, w)) < 0.3, rng.uniform(2, 80, (h, w)), 0).astype(np.float32)
-        sparse = np.where(rng.random((h, w)) < 0.05, gt, 0).astype(np.float32)
-        K = np.array([[30.0, 0, w / 2 - 0.3], [0, 30.0, h / 2 + 0.2], [0, 0, 1]])
-        io.write_rgb(sel / "image" / kitti.kitti_selection_filename(drive, frame, cam, "image"), rgb)
-        io.write_depth_png(sel / "velodyne_raw" / kitti.kitti_selection_filename(drive, frame, cam, "velodyne_raw"), sparse)
-        io.write_depth_png(sel / "groundtruth_depth" / kitti.kitti_selection_filename(drive, frame, cam, "groundtruth_depth"), gt)
-        kp = sel / "intrinsics" / kitti.kitti_selection_filename(drive, frame, cam, "intrinsics")
-        kp.parent.mkdir(parents=True, exist_ok=True)
-        kp.write_text(" ".join(f"{v:.6f}" for v in K.ravel()) + "\n")  # one line of 9 numbers, as released
-        truth[(drive, frame, cam)] = {"rgb": rgb, "gt": gt, "sparse": sparse, "K": K}
-    return truth
-
-
 def test_official_selection_names():
     assert kitti.kitti_selection_filename(DRIVE, 5, "image_02", "image") == \
         "2011_09_26_drive_0002_sync_image_0000000005_image_02.png"
@@ -308,7 +232,7 @@ def test_official_selection_names():
 
 def test_list_and_read_kitti_val_selection(tmp_path):
     keys = [(DRIVE, 5, "image_03"), (DRIVE, 5, "image_02"), ("2011_10_03_drive_0047_sync", 761, "image_02")]
-    truth = _write_selection(tmp_path, keys)
+    truth = write_selection(tmp_path, keys)
     frames = kitti.list_kitti_val_selection(tmp_path)  # found below depth_selection/
     assert [f.name for f in frames] == ["2011_09_26_drive_0002_sync_0000000005_image_02",
                                         "2011_09_26_drive_0002_sync_0000000005_image_03",
@@ -334,32 +258,8 @@ def test_list_and_read_kitti_val_selection(tmp_path):
 # ----------------------------------------------------------------------------- KITTI raw drives -> sequences
 
 
-def _write_kitti_drive(tmp_path: Path, ids_depth, ids_rgb, h: int = 12, w: int = 16) -> tuple[Path, Path, dict]:
-    raw, dep = tmp_path / "raw", tmp_path / "depth"
-    date = DRIVE[:10]
-    (raw / date).mkdir(parents=True)
-    (raw / date / "calib_cam_to_cam.txt").write_text(
-        "calib_time: 09-Jan-2012 13:57:47\nR_rect_00: 1 0 0 0 1 0 0 0 1\n"
-        f"S_rect_02: {w} {h}\nP_rect_02: 20.0 0 7.5 1.0 0 21.0 5.5 0.2 0 0 1 0.003\n")
-    (raw / date / "calib_velo_to_cam.txt").write_text("R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\n")
-    rng = np.random.default_rng(0)
-    truth = {}
-    for i in ids_rgb:
-        rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
-        io.write_rgb(raw / date / DRIVE / "image_02" / "data" / f"{i:010d}.png", rgb)
-        truth[i] = {"rgb": rgb}
-    proj = dep / "train" / DRIVE / "proj_depth"
-    for i in ids_depth:
-        gt = rng.uniform(3, 60, (h, w)).astype(np.float32)
-        sp = np.where(rng.random((h, w)) < 0.1, gt, 0).astype(np.float32)
-        io.write_depth_png(proj / "groundtruth" / "image_02" / f"{i:010d}.png", gt)
-        io.write_depth_png(proj / "velodyne_raw" / "image_02" / f"{i:010d}.png", sp)
-        truth.setdefault(i, {}).update(gt=gt, sparse=sp)
-    return raw, dep, truth
-
-
 def test_convert_kitti_drive_splits_on_gaps(tmp_path):
-    raw, dep, truth = _write_kitti_drive(tmp_path, ids_depth=[5, 6, 7, 9, 10], ids_rgb=range(16))
+    raw, dep, truth = write_kitti_drive(tmp_path, ids_depth=[5, 6, 7, 9, 10], ids_rgb=range(16))
     assert kitti.list_kitti_dc_drives(dep) == {DRIVE: "train"}
     paths = kitti.convert_kitti_drive(raw, dep, DRIVE, tmp_path / "seq", progress=False)
     assert [p.name for p in paths] == [f"{DRIVE}_image_02", f"{DRIVE}_image_02_part1"]
@@ -374,7 +274,7 @@ def test_convert_kitti_drive_splits_on_gaps(tmp_path):
 
 
 def test_convert_kitti_drive_errors(tmp_path):
-    raw, dep, _ = _write_kitti_drive(tmp_path, ids_depth=[5, 6], ids_rgb=[5])
+    raw, dep, _ = write_kitti_drive(tmp_path, ids_depth=[5, 6], ids_rgb=[5])
     with pytest.raises(FileNotFoundError, match="0000000006.png"):
         kitti.convert_kitti_drive(raw, dep, DRIVE, tmp_path / "seq")
     with pytest.raises(FileNotFoundError, match="neither train"):
