@@ -33,8 +33,8 @@ def setup(seed: int = 0, threads: int = 1, figsize: tuple[float, float] = (8.0, 
     """Make a notebook deterministic and its outputs comparable under nbval.
 
     Seeds everything, fixes torch / OpenCV thread counts (results and speed then do not depend on the
-    machine's core count; one thread by default: notebook tensors are small, and inside a Jupyter kernel
-    two spinning OpenMP threads on two cores made a training step 0.2 s -> 1.9 s, measured), sets a fixed
+    machine's core count; one thread by default: notebook tensors are small, and two spinning OpenMP threads
+    inside a Jupyter kernel slow a training step down many times, see ``benchmarks/README.md``), sets a fixed
     figure size and a low dpi (small stored PNGs), short NumPy and torch print formats, and silences tqdm
     bars (``SELFDECO_PROGRESS=0``).
     """

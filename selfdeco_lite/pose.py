@@ -81,9 +81,8 @@ class PoseOptions:
     Matching:
         max_keypoints: keypoints per image (best by score).
         ratio: Lowe's ratio (e.g. 0.8, Lowe 2004); ``None`` (default) disables the test.
-        mutual: require mutual nearest neighbours (default; with ``ratio=None`` it keeps 1.5-2x more
-            true matches than the ratio test on the real HoloLens frames, and MAGSAC copes with the
-            extra outliers).
+        mutual: require mutual nearest neighbours (default; without a ratio test it keeps more true
+            matches, and MAGSAC copes with the extra outliers: ``benchmarks/README.md``, ``pose``).
         exact_matching: exact brute-force nearest neighbours instead of FLANN (default; for a
             thousand XFeat descriptors it is also faster than FLANN).
         detector: extra method-specific options for :func:`~selfdeco_lite.keypoints.detect_and_describe`.
@@ -93,8 +92,7 @@ class PoseOptions:
             within ``radius`` pixels (Euclidean); without one it is dropped. ``None`` (default): the
             long image side / :data:`RADIUS_DIVISOR` (3.6 px at 160x120, 6 px at 270x180, 14 px at
             640x480), because a LiDAR's samples have a fixed angular spacing, so their pixel spacing
-            grows with the image (with 500 sensor samples at 270x180, one per ~100 pixels, the old
-            long side / 80 = 3.4 px left most matches without depth).
+            grows with the image (the measurement behind the divisor: ``benchmarks/README.md``, ``pose``).
         max_depth_spread: drop a keypoint when the valid sparse depths within ``radius`` differ by more
             than this fraction, ``(max - min) / min`` (it sits on a depth edge and could take either
             side's depth); ``None`` keeps it.
