@@ -20,6 +20,7 @@ import time
 import torch
 
 from selfdeco_lite.model import VARIANTS, SelfDeco, count_macs, count_parameters
+from selfdeco_lite.utils import markdown_header, markdown_row
 
 
 def make_inputs(width: int, height: int, seed: int = 0):
@@ -54,20 +55,18 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in a.sizes]
     print(f"# SelfDeco inference, {a.encoder}, batch 1, float32, CPU {a.threads} threads, torch {torch.__version__}")
-    head = " | ".join(f"GMAC {w}x{h}" for w, h in sizes) + " | " + " | ".join(f"ms {w}x{h} (median / min)"
-                                                                            for w, h in sizes)
-    print(f"| variant | width | params (M) | {head} |")
-    print("|---|---|---|" + "---|" * (2 * len(sizes)))
+    header = ["variant", "width", "params (M)", *(f"GMAC {w}x{h}" for w, h in sizes),
+              *(f"ms {w}x{h} (median / min)" for w, h in sizes)]
+    print(markdown_header(header))
     for width in a.widths:
         for variant in a.variants:
             torch.manual_seed(0)
             model = SelfDeco(variant, a.encoder, width=width).eval()
             macs = [count_macs(model, h, w) / 1e9 for w, h in sizes]
             ms = [time_forward(model, w, h, a.repeats) for w, h in sizes]
-            print(f"| {variant} | {width:g} | {count_parameters(model) / 1e6:.2f} | "
-                  + " | ".join(f"{m:.2f}" for m in macs) + " | "
-                  + " | ".join(f"{t * 1e3:.0f} / {b * 1e3:.0f}" for t, b in ms) + " |",
-                  flush=True)
+            cells = [variant, f"{width:g}", count_parameters(model) / 1e6, *macs,
+                     *(f"{t * 1e3:.0f} / {b * 1e3:.0f}" for t, b in ms)]
+            print(markdown_row(cells, digits=2), flush=True)
     return 0
 
 

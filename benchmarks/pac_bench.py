@@ -42,6 +42,7 @@ import time
 import torch
 
 from selfdeco_lite.pac import default_chunk, pac_conv2d, pac_conv2d_unfold
+from selfdeco_lite.utils import markdown_header, markdown_row
 
 METHODS = {"fast": pac_conv2d, "unfold": pac_conv2d_unfold}
 # The case; KITTI-like: the 1/4-scale PAC of the network (64 depth channels) for the paper's KITTI input
@@ -203,10 +204,9 @@ def main(argv=None) -> int:
     device = torch.device(a.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {a.threads} threads"
     print(f"# PAC forward+backward, 3x3 kernel, float32, {name}, torch {torch.__version__}")
-    print("| case (B, C, H, W, Cg) | max diff / max | fast ms (median/min) | unfold ms (median/min) | speed-up "
-          "| GEMM floor ms | bound | fast MiB | unfold MiB | memory ratio |"
-          + (" RSS fast / unfold MiB |" if a.rss else ""))
-    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|" if a.rss else ""))
+    header = ["case (B, C, H, W, Cg)", "max diff / max", "fast ms (median/min)", "unfold ms (median/min)", "speed-up",
+              "GEMM floor ms", "bound", "fast MiB", "unfold MiB", "memory ratio"]
+    print(markdown_header(header + (["RSS fast / unfold MiB"] if a.rss else [])))
     for case in cases:
         worst = check_equal(case, device)
         t = time_methods(case, device, a.repeats)
@@ -214,14 +214,14 @@ def main(argv=None) -> int:
         args = make_inputs(case, device)
         peak = peak_bytes_cuda if device.type == "cuda" else peak_bytes_profiler
         mem = {n: peak(fn, args) / 2 ** 20 for n, fn in METHODS.items()}
-        row = (f"| {case} | {worst:.1e} | {t['fast'][0] * 1e3:.1f} / {t['fast'][1] * 1e3:.1f} "
-               f"| {t['unfold'][0] * 1e3:.1f} / {t['unfold'][1] * 1e3:.1f} | {t['unfold'][0] / t['fast'][0]:.2f}x "
-               f"| {floor * 1e3:.1f} | {t['unfold'][0] / floor:.1f}x "
-               f"| {mem['fast']:.1f} | {mem['unfold']:.1f} | {mem['fast'] / mem['unfold']:.2f} |")
+        cells = [case, f"{worst:.1e}", f"{t['fast'][0] * 1e3:.1f} / {t['fast'][1] * 1e3:.1f}",
+                 f"{t['unfold'][0] * 1e3:.1f} / {t['unfold'][1] * 1e3:.1f}", f"{t['unfold'][0] / t['fast'][0]:.2f}x",
+                 f"{floor * 1e3:.1f}", f"{t['unfold'][0] / floor:.1f}x", f"{mem['fast']:.1f}", f"{mem['unfold']:.1f}",
+                 f"{mem['fast'] / mem['unfold']:.2f}"]
         if a.rss and device.type == "cpu":
             rss = {n: peak_bytes_rss(n, case, a.threads) / 2 ** 20 for n in METHODS}
-            row += f" {rss['fast']:.0f} / {rss['unfold']:.0f} |"
-        print(row, flush=True)
+            cells.append(f"{rss['fast']:.0f} / {rss['unfold']:.0f}")
+        print(markdown_row(cells), flush=True)
     return 0
 
 

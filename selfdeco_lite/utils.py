@@ -21,7 +21,8 @@ import torch
 from torch import Tensor
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "PROGRESS_ENV", "file_digest", "sha256_file", "image_to_tensor",
-           "markdown_table", "progress_enabled", "progress_bar", "renamed_kwargs", "moved_names"]
+           "markdown_table", "markdown_header", "markdown_row", "progress_enabled", "progress_bar", "renamed_kwargs",
+           "moved_names"]
 
 #: Channel mean and standard deviation of ImageNet's RGB images in [0, 1] (torchvision's normalisation).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -84,9 +85,17 @@ def markdown_table(rows: Sequence[dict | Sequence], digits: int = 3, header: Seq
         bad = [len(c) for c in cells if len(c) != len(header)]
         if bad:
             raise ValueError(f"markdown_table: {len(header)} columns in the header but a row has {bad[0]}")
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_cell(v, digits) for v in c) + " |" for c in cells]
-    return "\n".join(lines)
+    return "\n".join([markdown_header(header), *(markdown_row(c, digits) for c in cells)])
+
+
+def markdown_header(header: Sequence[str]) -> str:
+    """The first two lines of a Markdown table (for tables printed row by row, e.g. long benchmarks)."""
+    return "| " + " | ".join(header) + " |\n" + "|" + "---|" * len(header)
+
+
+def markdown_row(cells: Sequence, digits: int = 3) -> str:
+    """One Markdown table row; floats with ``digits`` decimals, everything else with ``str``."""
+    return "| " + " | ".join(_cell(v, digits) for v in cells) + " |"
 
 
 def progress_enabled(progress: bool | None = None) -> bool:
