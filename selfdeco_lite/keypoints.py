@@ -296,7 +296,35 @@ def _load_xfeat_file(path: str, device: str, verify: bool):
     state = torch.load(p, map_location="cpu", weights_only=True)
     model = XFeat(top_k=DEFAULT_MAX_KEYPOINTS)
     model.net.load_state_dict(state, strict=True)
-    return model.eval().to(device)
+    model = model.eval().to(device)
+    _fuse_conv_bn(model.net)  # inference only: BatchNorm folded into the convolution before it
+    model.net.to(memory_format=torch.channels_last)
+    return model
+
+
+def _fuse_conv_bn(module: nn.Module) -> nn.Module:
+    """Fold every ``Conv2d`` followed by an eval-mode ``BatchNorm2d`` inside an ``nn.Sequential`` into one
+    convolution, in place: ``W' = W / sqrt(var + eps)``, ``b' = (b - mean) / sqrt(var + eps)`` (times the
+    BatchNorm's affine weight and plus its bias where it has them). Same outputs up to float round-off,
+    one pass over the feature map instead of two; with channels-last memory XFeat's forward on CPU is
+    about a quarter faster (``benchmarks/README.md``)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for name, child in module.named_children():
+        if isinstance(child, nn.Sequential):
+            layers, out, i = list(child), [], 0
+            while i < len(layers):
+                a, b = layers[i], layers[i + 1] if i + 1 < len(layers) else None
+                if isinstance(a, nn.Conv2d) and isinstance(b, nn.BatchNorm2d) and not b.training:
+                    out.append(fuse_conv_bn_eval(a, b))
+                    i += 2
+                else:
+                    out.append(_fuse_conv_bn(a))
+                    i += 1
+            setattr(module, name, nn.Sequential(*out))
+        else:
+            _fuse_conv_bn(child)
+    return module
 
 
 def load_xfeat(weights: str | os.PathLike | None = None, device: str | torch.device = "cpu", verify: bool = True):
@@ -604,7 +632,10 @@ def _knn_exact(query: np.ndarray, train: np.ndarray, binary: bool, k: int,
     a = torch.from_numpy(np.ascontiguousarray(query, np.float32))
     b = torch.from_numpy(np.ascontiguousarray(train, np.float32))
     d2 = torch.addmm((a * a).sum(1, keepdim=True) + (b * b).sum(1)[None], a, b.T, beta=1.0, alpha=-2.0)
-    val, ind = torch.topk(d2, kk, dim=1, largest=False, sorted=True)
+    if kk == 1:  # a plain minimum is cheaper than topk
+        val, ind = (t[:, None] for t in d2.min(dim=1))
+    else:
+        val, ind = torch.topk(d2, kk, dim=1, largest=False, sorted=True)
     idx[:, :kk], dist[:, :kk] = ind.numpy(), val.clamp_min(0).sqrt().double().numpy()
     return idx, dist, (d2.argmin(dim=0).numpy().astype(np.int64) if back else None)
 
@@ -649,7 +680,8 @@ def match_features(f1: Features, f2: Features, ratio: float | None = DEFAULT_RAT
         return np.zeros((0, 2), dtype=np.int64)
     back = None
     if exact:
-        idx, dist, back = _knn_exact(f1.descriptors, f2.descriptors, f1.binary, 2, back=mutual)
+        k = 1 if ratio is None else 2  # the second neighbour only serves the ratio test
+        idx, dist, back = _knn_exact(f1.descriptors, f2.descriptors, f1.binary, k, back=mutual)
     else:
         idx, dist = _knn(f1.descriptors, f2.descriptors, f1.binary, 2, trees, checks, seed)
     keep = idx[:, 0] >= 0
