@@ -148,3 +148,15 @@ def test_the_library_uses_no_deprecated_name():
         for name in _modules():
             if name not in ("selfdeco_lite.real_data", "selfdeco_lite.download", "selfdeco_lite.__main__"):
                 importlib.import_module(name)
+
+
+def test_every_subpackage_is_in_the_distribution():
+    """pyproject lists packages explicitly: a sub-package missing there works editable and breaks a wheel."""
+    import tomllib
+
+    pyproject = PKG.parent / "pyproject.toml"
+    if not pyproject.is_file():
+        pytest.skip("an installed copy: no pyproject.toml next to the package")
+    listed = set(tomllib.loads(pyproject.read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(PKG.parent).parts) for p in PKG.rglob("__init__.py")}
+    assert found == listed
