@@ -50,7 +50,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
                                    "object, handheld camera, multi-beam LiDAR) and write it as a sequence folder.")
     s.add_argument("out", type=Path, help="output sequence folder (or parent folder with --sequences > 1)")
     s.add_argument("--frames", type=int, default=10, help="frames per sequence (default 10)")
-    s.add_argument("--size", type=_size, default=(160, 120), metavar="WxH", help="image size (default 160x120)")
+    s.add_argument("--size", type=_size, default="160x120", metavar="WxH", help="image size (default 160x120)")
     s.add_argument("--seed", type=int, default=0, help="random seed; sequence i uses seed+i (default 0)")
     s.add_argument("--sequences", type=int, default=1, help="number of sequences: OUT/seq_000, ... (default 1)")
     s.add_argument("--beams", type=int, default=16, help="LiDAR beams (default 16)")

@@ -198,3 +198,9 @@ def test_train_rejects_bad_settings(data_root, tmp_path, capsys):
     assert "learning_rate" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["train", str(data_root), "--out", str(tmp_path / "c"), "--steps", "2", "--epochs", "2"])
+
+
+def test_synth_default_size_is_160x120(tmp_path):
+    """The default is WxH text too, converted like a given --size (a (W, H) tuple default would be read as (H, W))."""
+    assert main(["synth", str(tmp_path / "d"), "--frames", "2", "--static"]) == 0
+    assert io.read_sequence(tmp_path / "d").image_size == (120, 160)
