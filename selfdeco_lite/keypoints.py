@@ -349,18 +349,48 @@ def load_xfeat(weights: str | os.PathLike | None = None, device: str | torch.dev
     return _cached_network(key, lambda: _load_xfeat_file(*key[1:]))
 
 
-XFEAT_MIN_SIZE = 640
-"""Images whose long side is below this many pixels (VGA, the size XFeat is made for) are enlarged by
-an integer factor for XFeat, the nearest integer to ``640 / long side``: x4 at 160x120, x2 at 320x240 and
-at 270x180. Enlarging small images makes the poses more accurate (``benchmarks/README.md``)."""
+XFEAT_MIN_SIZE = 480
+"""Small images are enlarged for XFeat, whose descriptors live on a 1/8-resolution grid: by the largest
+multiple of 0.5 that keeps the long side within this many pixels (at least 1): x3 at 160x120, x1.5 at
+320x240 and at 270x180, x1 from 640x480 up. On the synthetic rooms and the real 270x180 frames this is
+as accurate as the earlier nearest integer to ``640 / long side`` (x4, x2, x2) at about 60 % of the
+network's time (``benchmarks/README.md``, ``keypoints``)."""
 
 
 def _xfeat_upscale(h: int, w: int, upscale: float | None) -> float:
+    """The enlargement factor :func:`_detect_xfeat` applies (see :data:`XFEAT_MIN_SIZE`)."""
     if upscale is None:
-        return float(max(1, int(np.floor(XFEAT_MIN_SIZE / max(h, w) + 0.5))))
+        return max(1.0, float(np.floor(2 * XFEAT_MIN_SIZE / max(h, w))) / 2)
     if upscale <= 0:
         raise ValueError(f"upscale: expected a positive factor or None (automatic), got {upscale}")
     return float(upscale)
+
+
+_NMS_RADIUS = 2
+"""Half-width of XFeat's non-maximum suppression window (5 x 5, as in kornia's ``detectAndCompute``)."""
+
+
+def _strict_maxima(heat: Tensor, threshold: float, h: int, w: int, r: int = _NMS_RADIUS) -> tuple[Tensor, Tensor]:
+    """Rows ``v`` and columns ``u`` of the strict maxima of ``heat`` (Hm, Wm) in a (2r+1)^2 window that
+    exceed ``threshold``, within the first ``h`` rows and ``w`` columns, in row-major order.
+
+    The rule of :func:`kornia.geometry.subpix.nms2d` (``mask_only=True``) and the threshold test, but
+    only the pixels above the threshold are compared with their neighbours (a few thousand instead of
+    the whole map, 24 comparisons each); as there, the ``r`` first and last rows and columns of the map
+    are never maxima.
+    """
+    hm, wm = heat.shape
+    inner = heat[r:min(h, hm - r), r:min(w, wm - r)]
+    v, u = torch.nonzero(inner > threshold, as_tuple=True)
+    v, u = v + r, u + r
+    d = torch.arange(-r, r + 1, device=heat.device)
+    dy, dx = torch.meshgrid(d, d, indexing="ij")
+    off = (dy * wm + dx).reshape(-1)
+    off = off[off != 0]
+    flat = heat.reshape(-1)
+    idx = v * wm + u
+    keep = (flat[idx[:, None] + off[None]] < flat[idx][:, None]).all(dim=1)
+    return v[keep], u[keep]
 
 
 @torch.inference_mode()
@@ -375,19 +405,22 @@ def _detect_xfeat(img: np.ndarray, max_keypoints: int, device="cpu", weights=Non
 
     * the image is padded (edge replication) to multiples of 32 instead of resized, so keypoints
       lie on the input's own pixel grid (maxima in the padding are dropped);
-    * ``upscale`` enlarges the image first (bilinear); ``None`` picks the integer factor nearest to
-      :data:`XFEAT_MIN_SIZE` / long side (4 at 160x120, 2 at 320x240 and 270x180, 1 from 640x480
-      up), because the descriptors live on a 1/8-resolution grid;
+    * ``upscale`` enlarges the image first (bilinear); ``None`` picks the largest multiple of 0.5 that
+      keeps the long side within :data:`XFEAT_MIN_SIZE` (3 at 160x120, 1.5 at 320x240 and 270x180,
+      1 from 640x480 up), because the descriptors live on a 1/8-resolution grid;
     * ``subpixel`` refines each maximum by a parabola through the log-heatmap along ``u`` and ``v``.
+
+    The network averages the colour channels first, so the grey image (the mean of R, G, B) is what
+    gets enlarged: the same input as enlarging the colour image, a third of the work. Only the pixels
+    above the threshold are tested for maxima (:func:`_strict_maxima`).
 
     A keypoint at ``u'`` of the enlarged image is at ``u = (u' + 0.5) W / W' - 0.5`` in the input.
     """
     from kornia.feature.xfeat import InterpolateSparse2d
-    from kornia.geometry.subpix import nms2d
 
     model = load_xfeat(weights, device, verify)
     h, w = img.shape[:2]
-    x = image_to_tensor(img, device)
+    x = image_to_tensor(img, device).mean(dim=1, keepdim=True)  # XFeatModel.forward's first step
     s = _xfeat_upscale(h, w, upscale)
     if s != 1.0:
         x = F.interpolate(x, size=(round(h * s), round(w * s)), mode="bilinear", align_corners=False)
@@ -395,20 +428,21 @@ def _detect_xfeat(img: np.ndarray, max_keypoints: int, device="cpu", weights=Non
     Hp, Wp = -(-H // 32) * 32, -(-W // 32) * 32
     x = F.pad(x, (0, Wp - W, 0, Hp - H), mode="replicate")
     desc_map, logits, reliability = model.net(x)
-    heat = F.pixel_shuffle(F.softmax(logits, dim=1)[:, :64], 8)  # (1, 1, Hp, Wp): channel (y%8)*8 + x%8
-    peaks = nms2d(heat, (5, 5), mask_only=True) & (heat > detection_threshold)
-    v, u = torch.nonzero(peaks[0, 0, :H, :W], as_tuple=True)
+    heat = F.pixel_shuffle(F.softmax(logits, dim=1)[:, :64], 8)[0, 0]  # (Hp, Wp): channel (y%8)*8 + x%8
+    v, u = _strict_maxima(heat, detection_threshold, H, W)
     uv = torch.stack([u, v], dim=1).float()
-    score = heat[0, 0, v, u] * InterpolateSparse2d("bilinear")(reliability, uv[None], Hp, Wp)[0, :, 0]
+    score = heat[v, u] * InterpolateSparse2d("bilinear")(reliability, uv[None], Hp, Wp)[0, :, 0]
     score, order = torch.topk(score, min(max_keypoints, len(score)))
     u, v, uv = u[order], v[order], uv[order]
     desc = F.normalize(InterpolateSparse2d("bicubic")(F.normalize(desc_map, dim=1), uv[None], Hp, Wp)[0], dim=-1)
-    if subpixel and len(u):
-        logh = heat[0, 0].clamp_min(1e-12).log()
-        pad = F.pad(logh[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
-        c = logh[v, u]
-        uv[:, 0] += _quadratic_offset(pad[v + 1, u], c, pad[v + 1, u + 2])
-        uv[:, 1] += _quadratic_offset(pad[v, u + 1], c, pad[v + 2, u + 1])
+    if subpixel and len(u):  # maxima lie >= 2 pixels inside the map: the four neighbours exist
+
+        def logh(dv: int, du: int) -> Tensor:
+            return heat[v + dv, u + du].clamp_min(1e-12).log()
+
+        c = logh(0, 0)
+        uv[:, 0] += _quadratic_offset(logh(0, -1), c, logh(0, 1))
+        uv[:, 1] += _quadratic_offset(logh(-1, 0), c, logh(1, 0))
     uv = uv.double().cpu().numpy()
     uv = np.stack([(uv[:, 0] + 0.5) * w / W - 0.5, (uv[:, 1] + 0.5) * h / H - 0.5], axis=1)
     return _features(uv, score.float().cpu().numpy(), desc.float().cpu().numpy(), False, max_keypoints)
@@ -611,10 +645,12 @@ def _knn(query: np.ndarray, train: np.ndarray, binary: bool, k: int, trees: int,
 def _knn_exact(query: np.ndarray, train: np.ndarray, binary: bool, k: int,
                back: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Exact k nearest ``train`` rows of every ``query`` row by brute force: indices and distances like
-    :func:`_knn`, and with ``back`` the nearest ``query`` row of every ``train`` row (else ``None``).
+    :func:`_knn`, and with ``back`` the nearest ``query`` row of every ``train`` row that is some query's
+    nearest neighbour (-1 for the other rows, which no mutual check asks about; else ``None``).
 
-    Float descriptors: ``d^2 = |a|^2 + |b|^2 - 2 a.b`` from one torch matrix product and ``topk``
-    (both directions from the same matrix); binary: OpenCV's brute-force Hamming matcher.
+    Float descriptors: ``argmin_j d^2(i, j) = argmin_j |b_j|^2 - 2 a_i . b_j`` from one torch matrix
+    product (``|a_i|^2`` is added to the chosen distances only), the reductions along contiguous rows;
+    the way back multiplies just the train rows it needs. Binary: OpenCV's brute-force Hamming matcher.
     """
     n, m = len(query), len(train)
     idx = np.full((n, k), -1, dtype=np.int64)
@@ -631,13 +667,21 @@ def _knn_exact(query: np.ndarray, train: np.ndarray, binary: bool, k: int,
         return idx, dist, rev
     a = torch.from_numpy(np.ascontiguousarray(query, np.float32))
     b = torch.from_numpy(np.ascontiguousarray(train, np.float32))
-    d2 = torch.addmm((a * a).sum(1, keepdim=True) + (b * b).sum(1)[None], a, b.T, beta=1.0, alpha=-2.0)
-    if kk == 1:  # a plain minimum is cheaper than topk
-        val, ind = (t[:, None] for t in d2.min(dim=1))
+    na, nb = (a * a).sum(1), (b * b).sum(1)
+    part = torch.addmm(nb[None], a, b.T, beta=1.0, alpha=-2.0).numpy()  # (n, m): d^2 - |a_i|^2
+    if kk == 1:  # a plain minimum is cheaper than a partial sort
+        ind = part.argmin(axis=1)[:, None]
     else:
-        val, ind = torch.topk(d2, kk, dim=1, largest=False, sorted=True)
-    idx[:, :kk], dist[:, :kk] = ind.numpy(), val.clamp_min(0).sqrt().double().numpy()
-    return idx, dist, (d2.argmin(dim=0).numpy().astype(np.int64) if back else None)
+        ind = np.argpartition(part, kk - 1, axis=1)[:, :kk]
+        ind = np.take_along_axis(ind, np.argsort(np.take_along_axis(part, ind, 1), axis=1, kind="stable"), 1)
+    d2 = np.take_along_axis(part, ind, 1).astype(np.float64) + na.numpy()[:, None].astype(np.float64)
+    idx[:, :kk], dist[:, :kk] = ind, np.sqrt(np.maximum(d2, 0.0))
+    if not back:
+        return idx, dist, None
+    rev = np.full(m, -1, dtype=np.int64)
+    need = np.unique(ind[:, 0])
+    rev[need] = torch.addmm(na[None], b[need], a.T, beta=1.0, alpha=-2.0).numpy().argmin(axis=1)
+    return idx, dist, rev
 
 
 def match_features(f1: Features, f2: Features, ratio: float | None = DEFAULT_RATIO, mutual: bool = False,

@@ -52,6 +52,9 @@ __all__ = [
     "lift_keypoints",
     "pose_uncertainty_px",
     "pose_from_correspondences",
+    "refine_pose",
+    "REFINE_ROUNDS",
+    "LEGACY_OPTIONS",
     "estimate_pose_from_features",
     "estimate_pose",
     "rotation_error_deg",
@@ -100,15 +103,23 @@ class PoseOptions:
     PnP-RANSAC (``cv2.solvePnPRansac``):
         pnp: the robust solver, one of :data:`PNP_METHODS`: ``"epnp"`` (classic RANSAC, EPnP on minimal
             sets), ``"sqpnp"`` (classic RANSAC, SQPnP hypotheses), ``"magsac"`` (OpenCV's USAC with
-            MAGSAC++ scoring and local optimisation, ``cv2.USAC_MAGSAC``).
+            MAGSAC++ scoring, ``cv2.USAC_MAGSAC``).
+        local_optimisation: run MAGSAC++'s sigma-consensus local optimisation on every new best model
+            (``"magsac"`` only). Off by default: it costs about as much as everything else after the
+            matching, and the widened re-selection of ``refine`` recovers the same accuracy
+            (``benchmarks/README.md``, ``pose``).
         ransac_threshold: inlier reprojection error in pixels (of this image size).
         ransac_iterations: maximum number of hypotheses.
         ransac_confidence: stop early once the best model is this likely to be right.
         seed: RANSAC's random seed. OpenCV's random generator is process-wide state, so every solve sets
             it (``cv2.setRNGSeed(seed)``, and USAC's ``randomGeneratorState``) right before sampling: the
             same inputs and seed give the same pose whatever ran before. This changes OpenCV's global RNG.
-        refine: Levenberg-Marquardt refinement on the inliers (``cv2.solvePnPRefineLM``) and one
-            re-selection of the inliers with the refined pose.
+        refine: Levenberg-Marquardt refinement on the inliers (``cv2.solvePnPRefineLM``), alternated
+            with re-selecting the inliers under the refined pose, at most :data:`REFINE_ROUNDS` times and
+            until the set stops changing (:func:`refine_pose`).
+        refine_widen: the first re-selection keeps correspondences within ``refine_widen x
+            ransac_threshold`` (later ones within ``ransac_threshold``): a RANSAC pose from a minimal
+            set is a little off, so inliers just beyond the threshold come back and pull it closer.
 
     Acceptance (otherwise ``ok=False`` with a reason):
         min_matches: matches after the ratio test.
@@ -133,11 +144,13 @@ class PoseOptions:
     radius: float | None = None
     max_depth_spread: float | None = None
     pnp: str = "magsac"
+    local_optimisation: bool = False
     ransac_threshold: float = 1.0
     ransac_iterations: int = 1000
     ransac_confidence: float = 0.999
     seed: int = 0
     refine: bool = True
+    refine_widen: float = 2.0
     min_matches: int = 20
     min_points_3d: int = 12
     min_inliers: int = 12
@@ -153,7 +166,7 @@ class PoseOptions:
             ("ransac_confidence", 0 < self.ransac_confidence < 1), ("min_points_3d", self.min_points_3d >= 6),
             ("min_inliers", self.min_inliers >= 4), ("min_matches", self.min_matches >= 0),
             ("min_spread", self.min_spread >= 0), ("max_translation", self.max_translation > 0),
-            ("max_pose_std_px", self.max_pose_std_px > 0),
+            ("max_pose_std_px", self.max_pose_std_px > 0), ("refine_widen", self.refine_widen >= 1),
             ("max_rotation_deg", 0 < self.max_rotation_deg <= 180),
             ("max_depth_spread", self.max_depth_spread is None or self.max_depth_spread >= 0),
             ("ratio", self.ratio is None or 0 < self.ratio <= 1), ("pnp", self.pnp in PNP_METHODS),
@@ -170,6 +183,8 @@ class PoseOptions:
         unknown = sorted(set(overrides) - names)
         if unknown:
             raise ValueError(f"unknown pose option(s) {unknown}; expected some of {sorted(names)}")
+        if not overrides:  # frozen: the options themselves serve
+            return options if options is not None else cls()
         base = asdict(options) if options is not None else {}
         return cls(**{**base, **overrides})
 
@@ -179,8 +194,17 @@ class PoseOptions:
 
     @classmethod
     def json_defaults(cls, stored: dict) -> dict:
-        """``stored`` options (from a cache) completed with today's defaults for fields added since."""
-        return {**cls().to_json(), **stored}
+        """``stored`` options (from a cache) completed for the fields added since: with the value that
+        reproduces what the older code did where the behaviour changed (:data:`LEGACY_OPTIONS`), else
+        with today's default. A cache from before a change in behaviour thus differs from today's
+        options, and :func:`~selfdeco_lite.pose_cache.precompute_poses` asks to recompute it."""
+        return {**cls().to_json(), **LEGACY_OPTIONS, **stored}
+
+
+LEGACY_OPTIONS = {"local_optimisation": True, "refine_widen": 1.0}
+"""The values of fields added in version 0.3 that reproduce the older behaviour, for caches that lack them
+(0.3 also detects XFeat keypoints at x1.5 instead of x2 on 270x180 frames: see
+:data:`~selfdeco_lite.keypoints.XFEAT_MIN_SIZE`)."""
 
 
 @dataclass
@@ -254,22 +278,34 @@ def lift_keypoints(uv: np.ndarray, sparse: np.ndarray, K: np.ndarray, radius: fl
     if radius < 0:
         raise ValueError(f"radius: expected >= 0 pixels, got {radius}")
     n, (h, w) = len(uv), d.shape
-    r = int(np.ceil(radius + 0.5))
-    dy, dx = np.mgrid[-r:r + 1, -r:r + 1].reshape(2, 1, -1)
-    base = np.floor(uv + 0.5).astype(np.int64)
-    cu, cv = base[:, :1] + dx[0], base[:, 1:] + dy[0]  # (N, M) candidate pixel centres
-    inside = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
-    z = np.where(inside, d[np.clip(cv, 0, h - 1), np.clip(cu, 0, w - 1)], 0.0).astype(np.float64)
-    dist = np.hypot(cu - uv[:, :1], cv - uv[:, 1:])
-    ok = inside & np.isfinite(z) & (z > 0) & ((dist <= radius + 1e-9) | ((dx == 0) & (dy == 0)))
-    best = np.argmin(np.where(ok, dist, np.inf), axis=1) if n else np.zeros(0, dtype=np.int64)
-    valid = ok.any(axis=1) if n else np.zeros(0, dtype=bool)
-    zb = z[np.arange(n), best]
-    if max_depth_spread is not None and n:
-        zmin = np.where(ok, z, np.inf).min(axis=1)
-        zmax = np.where(ok, z, -np.inf).max(axis=1)
+    r = int(np.ceil(radius + 0.5))  # the window of pixels within radius of any point of the keypoint's pixel
+    side = 2 * r + 1
+    base = np.floor(uv + 0.5).astype(np.int64)  # (N, 2): the pixel containing the keypoint
+    near = ((base >= -r) & (base < np.array([w, h]) + r)).all(axis=1)  # beyond: no pixel within radius
+    base = np.clip(base, -r, np.array([w, h]) + r - 1)
+    # index image of the valid sparse pixels (-1: none), padded so that every window fits
+    ok_px = np.isfinite(d) & (d > 0)
+    ys, xs = np.nonzero(ok_px)
+    label = np.full((h + 4 * r, w + 4 * r), -1, dtype=np.int32)
+    label[ys + 2 * r, xs + 2 * r] = np.arange(len(ys), dtype=np.int32)
+    windows = np.lib.stride_tricks.sliding_window_view(label, (side, side))[base[:, 1] + r, base[:, 0] + r]
+    kp_i, slot = np.nonzero(windows.reshape(n, -1) >= 0)  # the few (keypoint, valid pixel) pairs
+    dy, dx = slot // side - r, slot % side - r
+    dist = np.hypot(base[kp_i, 0] + dx - uv[kp_i, 0], base[kp_i, 1] + dy - uv[kp_i, 1])
+    q = near[kp_i] & ((dist <= radius + 1e-9) | ((dx == 0) & (dy == 0)))
+    kp_i, slot, dist = kp_i[q], slot[q], dist[q]
+    z = d[ys, xs].astype(np.float64)[windows.reshape(n, -1)[kp_i, slot]]
+    order = np.lexsort((slot, dist, kp_i))  # per keypoint: nearest first, ties in row-major window order
+    kp_s, z_s = kp_i[order], z[order]
+    first = np.flatnonzero(np.r_[True, kp_s[1:] != kp_s[:-1]]) if len(kp_s) else np.zeros(0, dtype=np.int64)
+    valid = np.zeros(n, dtype=bool)
+    zb = np.zeros(n)
+    valid[kp_s[first]] = True
+    zb[kp_s[first]] = z_s[first]
+    if max_depth_spread is not None and len(first):
+        zmin, zmax = np.minimum.reduceat(z_s, first), np.maximum.reduceat(z_s, first)
         with np.errstate(invalid="ignore", divide="ignore"):
-            valid &= (zmax - zmin) <= max_depth_spread * zmin
+            valid[kp_s[first]] &= (zmax - zmin) <= max_depth_spread * zmin
     rays = np.concatenate([uv, np.ones((n, 1))], axis=1) @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
     points = np.where(valid[:, None], rays * zb[:, None], np.nan)
     return points, valid
@@ -341,7 +377,8 @@ def _ransac(X: np.ndarray, x: np.ndarray, K: np.ndarray, opt: PoseOptions):
     if opt.pnp == "magsac":
         params = cv2.UsacParams()
         params.sampler, params.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MAGSAC
-        params.loMethod, params.final_polisher = cv2.LOCAL_OPTIM_SIGMA, cv2.MAGSAC
+        params.loMethod = cv2.LOCAL_OPTIM_SIGMA if opt.local_optimisation else cv2.LOCAL_OPTIM_NULL
+        params.final_polisher = cv2.MAGSAC
         params.threshold, params.confidence = opt.ransac_threshold, opt.ransac_confidence
         params.maxIterations, params.randomGeneratorState = opt.ransac_iterations, opt.seed
         try:
@@ -355,6 +392,40 @@ def _ransac(X: np.ndarray, x: np.ndarray, K: np.ndarray, opt: PoseOptions):
         X, x, K, None, iterationsCount=opt.ransac_iterations, reprojectionError=opt.ransac_threshold,
         confidence=opt.ransac_confidence, flags=flag)
     return found, rvec, tvec, inl
+
+
+REFINE_ROUNDS = 4
+"""At most this many Levenberg-Marquardt rounds in :func:`refine_pose` (it usually stops after 2-3)."""
+
+
+def refine_pose(X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+                inliers: np.ndarray, threshold: float, widen: float = 1.0, min_inliers: int = 4,
+                rounds: int = REFINE_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
+    r"""Alternate Levenberg-Marquardt on the inliers with re-selecting them under the refined pose.
+
+    Round ``k`` minimises :math:`\sum_{i \in I_k} \| \pi(K (R X_i + t)) - x_i \|^2` from the
+    current pose (``cv2.solvePnPRefineLM``), then takes
+    :math:`I_{k+1} = \{ i : e_i < \tau_k, z_i > 0 \}` with ``tau_0 = widen x threshold`` and
+    ``tau_k = threshold`` after; it stops when the set repeats, when it would fall below
+    ``min_inliers`` or after ``rounds`` rounds (the widened first set is always refined once more).
+
+    Args:
+        X: (N, 3) target-frame points; x: (N, 2) their source pixels; K: (3, 3) intrinsics.
+        rvec, tvec: the starting pose (Rodrigues vector and translation, ``X_s = R X + t``).
+        inliers: indices of the starting inliers (e.g. RANSAC's).
+        threshold: inlier reprojection error in pixels; widen: >= 1, the first round's factor.
+
+    Returns:
+        The refined ``(rvec, tvec)``.
+    """
+    for k in range(rounds):
+        rvec, tvec = cv2.solvePnPRefineLM(X[inliers], x[inliers], K, None, rvec, tvec, _LM_CRITERIA)
+        err, z = _reprojection(X, x, K, rvec, tvec)
+        new = np.flatnonzero((err < (widen if k == 0 else 1.0) * threshold) & (z > 0))
+        if len(new) < min_inliers or (np.array_equal(new, inliers) and not (k == 0 and widen > 1)):
+            break
+        inliers = new
+    return rvec, tvec
 
 
 def pose_from_correspondences(pts3d_t: np.ndarray, pts2d_s: np.ndarray, K: np.ndarray,
@@ -396,13 +467,9 @@ def pose_from_correspondences(pts3d_t: np.ndarray, pts2d_s: np.ndarray, K: np.nd
     if not found or inl is None or len(inl) < opt.min_inliers:
         k = 0 if inl is None else len(inl)
         return _fail(f"too few inliers: RANSAC found {k} < min_inliers={opt.min_inliers}", nm, n, k)
-    inliers = inl.reshape(-1)
     if opt.refine:
-        rvec, tvec = cv2.solvePnPRefineLM(X[inliers], x[inliers], K, None, rvec, tvec, _LM_CRITERIA)
-        err, z = _reprojection(X, x, K, rvec, tvec)
-        inliers = np.flatnonzero((err < opt.ransac_threshold) & (z > 0))
-        if len(inliers) >= opt.min_inliers:
-            rvec, tvec = cv2.solvePnPRefineLM(X[inliers], x[inliers], K, None, rvec, tvec, _LM_CRITERIA)
+        rvec, tvec = refine_pose(X, x, K, rvec, tvec, inl.reshape(-1), opt.ransac_threshold, opt.refine_widen,
+                                 opt.min_inliers)
     err, z = _reprojection(X, x, K, rvec, tvec)
     inliers = np.flatnonzero((err < opt.ransac_threshold) & (z > 0))
     med = float(np.median(err[inliers])) if len(inliers) else float("nan")

@@ -146,3 +146,115 @@ def test_pose_bench_data_on_a_tiny_synthetic_folder(tiny_dataset, capsys):
     assert set(r["reasons"]) == set(P.FAILURE_REASONS) and r["motion_m"] > 0
     assert bench._parse_set(["ratio=none", "mutual=true", "radius=6", "pnp=magsac", "detector.upscale=3"]) == \
         {"ratio": None, "mutual": True, "radius": 6, "pnp": "magsac", "detector": {"upscale": 3}}
+
+
+# ----------------------------------------------------------------------------- speed work of #14: same answers
+
+
+def _lift_reference(uv, sparse, K, radius, max_depth_spread=None):
+    """lift_keypoints' rule written as plain loops over every pixel (the definition, not the fast path)."""
+    h, w = sparse.shape
+    pts, valid = np.full((len(uv), 3), np.nan), np.zeros(len(uv), bool)
+    Kinv = np.linalg.inv(K)
+    for n, (u, v) in enumerate(uv):
+        cu, cv = int(np.floor(u + 0.5)), int(np.floor(v + 0.5))
+        cands = []
+        for j in range(h):
+            for i in range(w):
+                z = sparse[j, i]
+                d = np.hypot(i - u, j - v)
+                if np.isfinite(z) and z > 0 and (d <= radius + 1e-9 or (i == cu and j == cv)):
+                    cands.append((d, (j - cv) * 1000 + (i - cu), float(z)))  # ties: row-major window order
+        if not cands:
+            continue
+        zs = [c[2] for c in cands]
+        if max_depth_spread is not None and max(zs) - min(zs) > max_depth_spread * min(zs):
+            continue
+        valid[n] = True
+        pts[n] = min(cands)[2] * (Kinv @ [u, v, 1.0])
+    return pts, valid
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lift_keypoints_equals_the_pixel_loop_definition(seed):
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(6, 25)), int(rng.integers(6, 25))
+    sparse = np.where(rng.random((h, w)) < [0.02, 0.1, 0.4][seed % 3], rng.uniform(0.5, 5, (h, w)), 0.0)
+    sparse = sparse.astype(np.float32)
+    if seed % 2:
+        sparse[rng.random((h, w)) < 0.03] = np.nan  # NaN is no depth
+        sparse = np.round(sparse)  # equal depths
+    uv = np.c_[rng.uniform(-6, w + 6, 40), rng.uniform(-6, h + 6, 40)]
+    uv[::3] = np.round(uv[::3] * 2) / 2  # equal distances
+    K = sd.synthetic.intrinsics_for(w, h, 60.0)
+    for radius in (0.0, 1.0, 2.5, 4.0):
+        for spread in (None, 0.1):
+            X, valid = P.lift_keypoints(uv, sparse, K, radius, spread)
+            Xr, vr = _lift_reference(uv, sparse, K, radius, spread)
+            np.testing.assert_array_equal(valid, vr)
+            np.testing.assert_allclose(X[valid], Xr[vr], rtol=1e-12)
+            assert np.isnan(X[~valid]).all()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_strict_maxima_equal_kornia_nms(seed):
+    import torch
+    from kornia.geometry.subpix import nms2d
+
+    rng = np.random.default_rng(seed)
+    heat = torch.from_numpy(rng.random((40, 56)).astype(np.float32)) ** 4
+    heat[10:13, 20:23] = 0.9  # a plateau: no pixel of it is a strict maximum
+    h, w = 37, 50  # maxima only inside the first h rows and w columns (the rest is padding)
+    v, u = kp._strict_maxima(heat, 0.05, h, w)
+    want = (nms2d(heat[None, None], (5, 5), mask_only=True)[0, 0] & (heat > 0.05))[:h, :w]
+    wv, wu = torch.nonzero(want, as_tuple=True)
+    assert len(v) > 20
+    assert torch.equal(v, wv) and torch.equal(u, wu)  # same maxima, same (row-major) order
+
+
+def test_xfeat_enlargement_rule():
+    # the largest multiple of 0.5 that keeps the long side within XFEAT_MIN_SIZE, at least 1
+    sizes = {(120, 160): 3.0, (240, 320): 1.5, (180, 270): 1.5, (200, 200): 2.0, (480, 640): 1.0, (375, 1242): 1.0}
+    for (h, w), s in sizes.items():
+        assert kp._xfeat_upscale(h, w, None) == s
+        assert max(h, w) * s <= max(kp.XFEAT_MIN_SIZE, max(h, w))
+    assert kp._xfeat_upscale(120, 160, 2) == 2.0
+    with pytest.raises(ValueError, match="upscale"):
+        kp._xfeat_upscale(120, 160, 0)
+
+
+def test_refinement_recovers_the_pose_from_a_rough_start():
+    X, x, K, T = _scene(4, n=200, outliers=0.3)
+    rvec0, _ = cv2.Rodrigues(T[:3, :3])
+    rvec = rvec0 + np.array([[0.012], [-0.009], [0.006]])  # about 1 degree and 3 cm off
+    tvec = T[:3, 3:] + np.array([[0.03], [0.024], [-0.03]])
+    start = np.flatnonzero(P._reprojection(X, x, K, rvec, tvec)[0] < 1.0)  # a rough pose's inliers: some
+    true = np.flatnonzero(P._reprojection(X, x, K, rvec0, T[:3, 3:])[0] < 1.0)
+    assert len(start) < 0.7 * len(true)
+    for widen in (1.0, 2.0):
+        r, t = P.refine_pose(X, x, K, rvec, tvec, start, 1.0, widen)
+        Rr, _ = cv2.Rodrigues(r)
+        Te = np.eye(4)
+        Te[:3, :3], Te[:3, 3] = Rr, t.reshape(3)
+        assert P.rotation_error_deg(Te, T) < 0.1 and P.translation_error_m(Te, T) < 0.005, widen
+        final = np.flatnonzero(P._reprojection(X, x, K, r, t)[0] < 1.0)
+        assert len(final) >= 0.95 * len(true)  # the inliers the rough pose missed came back
+    # a set that would fall below min_inliers is not taken: the pose refined on the start set is returned
+    r, t = P.refine_pose(X, x, K, rvec, tvec, start, 1.0, 2.0, min_inliers=len(X) + 1)
+    r1, t1 = cv2.solvePnPRefineLM(X[start], x[start], K, None, rvec, tvec, P._LM_CRITERIA)
+    np.testing.assert_allclose(r, r1)
+    np.testing.assert_allclose(t, t1)
+
+
+def test_options_without_overrides_are_reused_and_old_caches_are_flagged():
+    opt = P.PoseOptions(radius=3.0)
+    assert P.PoseOptions.make(opt) is opt and P.PoseOptions.make(None) == P.PoseOptions()
+    assert P.PoseOptions.make(opt, seed=2).seed == 2 and opt.seed == 0
+    stored = P.PoseOptions().to_json()
+    for name in P.LEGACY_OPTIONS:
+        del stored[name]  # a cache written before these fields existed
+    completed = P.PoseOptions.json_defaults(stored)
+    assert completed != P.PoseOptions().to_json()  # made the old way: precompute asks to recompute
+    assert {k: completed[k] for k in P.LEGACY_OPTIONS} == P.LEGACY_OPTIONS
+    with pytest.raises(ValueError, match="refine_widen"):
+        P.PoseOptions(refine_widen=0.5)
