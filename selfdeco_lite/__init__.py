@@ -36,7 +36,7 @@ from . import (
 )
 from .utils import moved_names
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 __all__ = ["baselines", "data", "datasets", "evaluate", "geometry", "io", "keypoints", "losses", "metrics", "model",
            "nb", "pac", "pose", "pose_cache", "predict", "pretrained", "sample_data", "sparse_conv", "synthetic",
            "train", "utils", "viz", "warp", "__version__"]

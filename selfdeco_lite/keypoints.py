@@ -52,6 +52,7 @@ __all__ = [
     "XFEAT_SHA256",
     "XFEAT_INSTALL_HINT",
     "XFEAT_MIN_SIZE",
+    "XFEAT_TINY_SIZE",
     "R2D2_SHA256",
     "Features",
     "detect_and_describe",
@@ -351,16 +352,24 @@ def load_xfeat(weights: str | os.PathLike | None = None, device: str | torch.dev
 
 XFEAT_MIN_SIZE = 480
 """Small images are enlarged for XFeat, whose descriptors live on a 1/8-resolution grid: by the largest
-multiple of 0.5 that keeps the long side within this many pixels (at least 1): x3 at 160x120, x1.5 at
-320x240 and at 270x180, x1 from 640x480 up. On the synthetic rooms and the real 270x180 frames this is
-as accurate as the earlier nearest integer to ``640 / long side`` (x4, x2, x2) at about 60 % of the
-network's time (``benchmarks/README.md``, ``keypoints``)."""
+multiple of 0.5 that keeps the long side within this many pixels (at least 1): x1.5 at 270x180 and at
+320x240, x1 from 640x480 up. Tiny images (long side up to :data:`XFEAT_TINY_SIZE`) go to about VGA
+instead (x4 at 160x120). On the real 270x180 frames x1.5 is as accurate as x2 at about 60 % of the
+network's time; on the synthetic 160x120 rooms x3 doubles the rotation error of ceiling-heavy pairs
+(``benchmarks/README.md``, ``keypoints``)."""
+
+XFEAT_TINY_SIZE = 200
+"""Long side (pixels) up to which :func:`_xfeat_upscale` enlarges by the nearest integer to ``640 / long
+side`` (x4 at 160x120, x3 at 200x150): so few pixels need the full enlargement."""
 
 
 def _xfeat_upscale(h: int, w: int, upscale: float | None) -> float:
     """The enlargement factor :func:`_detect_xfeat` applies (see :data:`XFEAT_MIN_SIZE`)."""
     if upscale is None:
-        return max(1.0, float(np.floor(2 * XFEAT_MIN_SIZE / max(h, w))) / 2)
+        long_side = max(h, w)
+        if long_side <= XFEAT_TINY_SIZE:
+            return float(max(1, int(np.floor(640 / long_side + 0.5))))
+        return max(1.0, float(np.floor(2 * XFEAT_MIN_SIZE / long_side)) / 2)
     if upscale <= 0:
         raise ValueError(f"upscale: expected a positive factor or None (automatic), got {upscale}")
     return float(upscale)
@@ -405,9 +414,9 @@ def _detect_xfeat(img: np.ndarray, max_keypoints: int, device="cpu", weights=Non
 
     * the image is padded (edge replication) to multiples of 32 instead of resized, so keypoints
       lie on the input's own pixel grid (maxima in the padding are dropped);
-    * ``upscale`` enlarges the image first (bilinear); ``None`` picks the largest multiple of 0.5 that
-      keeps the long side within :data:`XFEAT_MIN_SIZE` (3 at 160x120, 1.5 at 320x240 and 270x180,
-      1 from 640x480 up), because the descriptors live on a 1/8-resolution grid;
+    * ``upscale`` enlarges the image first (bilinear); ``None`` picks the factor of
+      :data:`XFEAT_MIN_SIZE` (4 at 160x120, 1.5 at 270x180 and 320x240, 1 from 640x480 up), because
+      the descriptors live on a 1/8-resolution grid;
     * ``subpixel`` refines each maximum by a parabola through the log-heatmap along ``u`` and ``v``.
 
     The network averages the colour channels first, so the grey image (the mean of R, G, B) is what

@@ -203,7 +203,7 @@ class PoseOptions:
 
 LEGACY_OPTIONS = {"local_optimisation": True, "refine_widen": 1.0}
 """The values of fields added in version 0.3 that reproduce the older behaviour, for caches that lack them
-(0.3 also detects XFeat keypoints at x1.5 instead of x2 on 270x180 frames: see
+(0.3 also detects XFeat keypoints at x1.5 instead of x2 on 270x180 and 320x240 frames: see
 :data:`~selfdeco_lite.keypoints.XFEAT_MIN_SIZE`)."""
 
 

@@ -213,11 +213,14 @@ def test_strict_maxima_equal_kornia_nms(seed):
 
 
 def test_xfeat_enlargement_rule():
-    # the largest multiple of 0.5 that keeps the long side within XFEAT_MIN_SIZE, at least 1
-    sizes = {(120, 160): 3.0, (240, 320): 1.5, (180, 270): 1.5, (200, 200): 2.0, (480, 640): 1.0, (375, 1242): 1.0}
+    # tiny images: the nearest integer to 640 / long side; others: the largest multiple of 0.5 that keeps the
+    # long side within XFEAT_MIN_SIZE, at least 1
+    sizes = {(120, 160): 4.0, (150, 200): 3.0, (180, 240): 2.0, (240, 320): 1.5, (180, 270): 1.5,
+             (480, 640): 1.0, (375, 1242): 1.0}
     for (h, w), s in sizes.items():
-        assert kp._xfeat_upscale(h, w, None) == s
-        assert max(h, w) * s <= max(kp.XFEAT_MIN_SIZE, max(h, w))
+        assert kp._xfeat_upscale(h, w, None) == s, (h, w)
+        if max(h, w) > kp.XFEAT_TINY_SIZE:
+            assert max(h, w) * s <= max(kp.XFEAT_MIN_SIZE, max(h, w)) < max(h, w) * (s + 0.5)
     assert kp._xfeat_upscale(120, 160, 2) == 2.0
     with pytest.raises(ValueError, match="upscale"):
         kp._xfeat_upscale(120, 160, 0)
