@@ -434,10 +434,11 @@ def pose_from_correspondences(pts3d_t: np.ndarray, pts2d_s: np.ndarray, K: np.nd
     """Pose ``T_s_t`` from 3-D points of the target frame and their pixels in the source image.
 
     Solves :math:`\\min_{R,t} \\sum_i \\rho(\\| \\pi(K (R X_i + t)) - x_i \\|)` robustly:
-    ``cv2.solvePnPRansac`` (EPnP hypotheses from minimal sets, ``ransac_threshold`` px,
+    ``cv2.solvePnPRansac`` (hypotheses from minimal sets as ``pnp`` says, ``ransac_threshold`` px,
     ``ransac_iterations``, ``ransac_confidence``; the RNG is reseeded with ``seed`` before every solve,
-    so equal inputs give equal outputs), then LM refinement on the inliers and one re-selection
-    of inliers (within the threshold and in front of the camera), then the acceptance checks of
+    so equal inputs give equal outputs), then :func:`refine_pose` (LM on the inliers alternated with
+    re-selecting them: within the threshold, the first time ``refine_widen`` times it, and in front of
+    the camera) and a last re-selection within the threshold, then the acceptance checks of
     :class:`PoseOptions` (counts, finite, plausible size, spread, :func:`pose_uncertainty_px`).
 
     Args:
