@@ -289,12 +289,13 @@ def lift_keypoints(uv: np.ndarray, sparse: np.ndarray, K: np.ndarray, radius: fl
     label = np.full((h + 4 * r, w + 4 * r), -1, dtype=np.int32)
     label[ys + 2 * r, xs + 2 * r] = np.arange(len(ys), dtype=np.int32)
     windows = np.lib.stride_tricks.sliding_window_view(label, (side, side))[base[:, 1] + r, base[:, 0] + r]
-    kp_i, slot = np.nonzero(windows.reshape(n, -1) >= 0)  # the few (keypoint, valid pixel) pairs
+    windows = windows.reshape(n, side * side)
+    kp_i, slot = np.nonzero(windows >= 0)  # the few (keypoint, valid pixel) pairs
     dy, dx = slot // side - r, slot % side - r
     dist = np.hypot(base[kp_i, 0] + dx - uv[kp_i, 0], base[kp_i, 1] + dy - uv[kp_i, 1])
     q = near[kp_i] & ((dist <= radius + 1e-9) | ((dx == 0) & (dy == 0)))
     kp_i, slot, dist = kp_i[q], slot[q], dist[q]
-    z = d[ys, xs].astype(np.float64)[windows.reshape(n, -1)[kp_i, slot]]
+    z = d[ys, xs].astype(np.float64)[windows[kp_i, slot]]
     order = np.lexsort((slot, dist, kp_i))  # per keypoint: nearest first, ties in row-major window order
     kp_s, z_s = kp_i[order], z[order]
     first = np.flatnonzero(np.r_[True, kp_s[1:] != kp_s[:-1]]) if len(kp_s) else np.zeros(0, dtype=np.int64)

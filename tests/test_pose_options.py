@@ -194,6 +194,8 @@ def test_lift_keypoints_equals_the_pixel_loop_definition(seed):
             np.testing.assert_array_equal(valid, vr)
             np.testing.assert_allclose(X[valid], Xr[vr], rtol=1e-12)
             assert np.isnan(X[~valid]).all()
+    X, valid = P.lift_keypoints(np.zeros((0, 2)), sparse, K, 2.0)  # no keypoints
+    assert X.shape == (0, 3) and valid.shape == (0,)
 
 
 @pytest.mark.parametrize("seed", range(4))
