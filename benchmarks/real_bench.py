@@ -46,7 +46,7 @@ RUNS: dict[str, dict] = {
 
 def score(predictor, val: Path, radius: float) -> dict:
     """Mean metrics over every validation frame, and RMSE on the pixels far from the sparse points."""
-    m = evaluate.evaluate_far({"run": predictor}, val, radius)["run"]
+    m = evaluate.evaluate_regions({"run": predictor}, val, radius)["run"]
     return {k: m[k] for k in ("rmse", "mae", "delta1", "rmse_far")}
 
 

@@ -16,6 +16,12 @@ Every protocol returns the same dict (and ``--json`` writes it)::
 
 ``mean`` is the per-image average (KITTI devkit ``statMean``); ``mean`` and ``per_image`` are in the
 protocol's reporting units (NYUv2 and folders: m, 1/m and %; KITTI: mm, 1/km and %).
+
+With ``regions=True`` (the folder protocol, ``evaluate --regions``) the dict also holds ``"regions"``:
+``{"all": mean, "far": mean, "beyond": mean}`` -- every gt pixel, the pixels farther than ``far_radius`` px
+from every sparse point, and the pixels **beyond the sensor** (above the top measured pixel of their column,
+:func:`selfdeco_lite.metrics.beyond_sensor`), each averaged over the images that have gt in it (its own
+``n_images``; ``None`` when no image has) -- and each ``per_image`` entry a ``"regions"`` dict of the same form.
 """
 
 from __future__ import annotations
@@ -32,11 +38,21 @@ from . import io
 from .baselines import make_baseline
 from .datasets import kitti, nyuv2
 from .geometry import sample_sparse
-from .metrics import METRIC_KEYS, aggregate_metrics, depth_metrics, far_from_points, to_units, unit_labels
+from .metrics import (
+    METRIC_KEYS,
+    REGIONS,
+    aggregate_metrics,
+    aggregate_regions,
+    depth_metrics,
+    region_metrics,
+    to_units,
+    unit_labels,
+)
 from .utils import markdown_table, progress_bar, renamed_kwargs
 
 __all__ = ["Predictor", "make_predictor", "predict", "markdown_table", "kitti_interpolate_background",
-           "evaluate_folder", "evaluate_far", "evaluate_nyuv2", "evaluate_kitti", "format_table", "write_results"]
+           "evaluate_folder", "evaluate_regions", "evaluate_nyuv2", "evaluate_kitti", "format_table",
+           "format_region_table", "REGION_LABELS", "write_results"]
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], "np.ndarray | torch.Tensor"]
 
@@ -140,52 +156,67 @@ def _finish(protocol: str, predictor: Predictor, units: str, per_image: list[dic
             "seconds": time.perf_counter() - t0}
 
 
+def _folder_frames(data: str | Path) -> list[tuple[io.SequenceFolder, int]]:
+    """(sequence, frame index) of every frame of every sequence folder with ``gt/`` at or below ``data``."""
+    seqs = [s for s in map(io.read_sequence, io.find_sequences(data)) if s.has_gt]
+    if not seqs:
+        raise ValueError(f"{data}: no sequence folder with gt/ (ground truth) found; the folder protocol needs gt")
+    return [(s, i) for s in seqs for i in range(len(s))]
+
+
 @renamed_kwargs(show_progress="progress")
 def evaluate_folder(data: str | Path, predictor: Predictor, min_depth: float | None = None,
                     max_depth: float | None = None, units: str = "m", limit: int | None = None,
-                    progress: bool | None = None) -> dict:
+                    progress: bool | None = None, regions: bool = False, far_radius: float = 5.0) -> dict:
     """Evaluate on every frame of every sequence folder with ``gt/`` at or below ``data``.
 
     The predictor sees each frame's ``rgb``, ``sparse`` and the folder's ``K``; metrics against ``gt``
     within ``[min_depth, max_depth]`` (where given). ``per_image`` entries carry ``sequence`` and ``stem``.
+    With ``regions``, also the metrics on each region of :data:`selfdeco_lite.metrics.REGIONS` (see the
+    module docstring); ``far_radius`` (px) defines the ``"far"`` region.
     """
     t0 = time.perf_counter()
-    seqs = [io.read_sequence(p) for p in io.find_sequences(data)]
-    seqs = [s for s in seqs if s.has_gt]
-    if not seqs:
-        raise ValueError(f"{data}: no sequence folder with gt/ (ground truth) found; the folder protocol needs gt")
-    jobs = [(s, i) for s in seqs for i in range(len(s))][:limit]
+    jobs = _folder_frames(data)[:limit]
     per_image = []
     for seq, i in progress_bar(jobs, desc="evaluate", enabled=progress):
         f = seq.frame(i)
         pred = predict(predictor, f.rgb, f.sparse, seq.K)
-        per_image.append({"sequence": seq.name, "stem": f.stem,
-                          **depth_metrics(pred, f.gt, min_depth=min_depth, max_depth=max_depth)})
-    settings = {"data": str(data), "sequences": len(seqs), "min_depth": min_depth, "max_depth": max_depth}
-    return _finish("folder", predictor, units, per_image, settings, t0)
+        if regions:
+            reg = region_metrics(pred, f.gt, f.sparse, far_radius, min_depth=min_depth, max_depth=max_depth)
+            per_image.append({"sequence": seq.name, "stem": f.stem, **reg["all"], "regions": reg})
+        else:
+            per_image.append({"sequence": seq.name, "stem": f.stem,
+                              **depth_metrics(pred, f.gt, min_depth=min_depth, max_depth=max_depth)})
+    settings = {"data": str(data), "sequences": len({s.name for s, _ in jobs}), "min_depth": min_depth,
+                "max_depth": max_depth}
+    if regions:
+        settings["far_radius"] = far_radius
+    per_region = [r.pop("regions") for r in per_image] if regions else None
+    res = _finish("folder", predictor, units, per_image, settings, t0)
+    if per_region is not None:
+        conv = lambda m: None if m is None else to_units(m, units)  # noqa: E731
+        res["regions"] = {k: conv(v) for k, v in aggregate_regions(per_region).items()}
+        for row, reg in zip(res["per_image"], per_region):
+            row["regions"] = {k: conv(v) for k, v in reg.items()}
+    return res
 
 
-def evaluate_far(predictors: dict[str, Predictor], data: str | Path, far_radius: float = 5.0) -> dict[str, dict]:
-    """For each named predictor, over every frame with ``gt/`` under ``data``: RMSE / MAE / delta1 (mean over
-    images) and ``rmse_far``, the RMSE on pixels farther than ``far_radius`` px from every sparse point
-    (:func:`selfdeco_lite.metrics.far_from_points`: where a completion must infer depth, and where blob or
-    lattice artefacts show), with the number of ``images``."""
-    frames = [(s, i) for s in map(io.read_sequence, io.find_sequences(data)) if s.has_gt for i in range(len(s))]
-    if not frames:
-        raise ValueError(f"{data}: no sequence folder with gt/ found")
+def evaluate_regions(predictors: dict[str, Predictor], data: str | Path, far_radius: float = 5.0,
+                     progress: bool | None = False) -> dict[str, dict]:
+    """For each named predictor, the folder protocol with regions, flattened for tables: RMSE / MAE / delta1
+    on every gt pixel, ``rmse_far`` / ``mae_far`` farther than ``far_radius`` px from every sparse point and
+    ``rmse_beyond`` / ``mae_beyond`` beyond the sensor (metres, means over the images that have gt in the
+    region; NaN where none has), with the number of ``images`` and ``images_beyond``."""
     out = {}
     for name, predictor in predictors.items():
-        per_image, far = [], []
-        for seq, i in frames:
-            f = seq.frame(i)
-            pred = predict(predictor, f.rgb, f.sparse, seq.K)
-            per_image.append(depth_metrics(pred, f.gt))
-            gt_far = np.where(far_from_points(f.sparse, far_radius), f.gt, 0)
-            if (gt_far > 0).any():
-                far.append(depth_metrics(pred, gt_far))
-        mean = aggregate_metrics(per_image)
-        out[name] = {"rmse": mean["rmse"], "mae": mean["mae"], "delta1": mean["delta1"],
-                     "rmse_far": aggregate_metrics(far)["rmse"], "images": len(per_image)}
+        reg = evaluate_folder(data, predictor, units="si", progress=progress, regions=True,
+                              far_radius=far_radius)["regions"]
+        get = lambda r, k, reg=reg: float("nan") if reg[r] is None else reg[r][k]  # noqa: E731
+        out[name] = {"rmse": reg["all"]["rmse"], "mae": reg["all"]["mae"], "delta1": reg["all"]["delta1"],
+                     "rmse_far": get("far", "rmse"), "mae_far": get("far", "mae"),
+                     "rmse_beyond": get("beyond", "rmse"), "mae_beyond": get("beyond", "mae"),
+                     "images": reg["all"]["n_images"],
+                     "images_beyond": 0 if reg["beyond"] is None else reg["beyond"]["n_images"]}
     return out
 
 
@@ -276,6 +307,28 @@ def format_table(results: dict | Sequence[dict], names: Sequence[str] | None = N
     names = list(names) if names is not None else [r["predictor"] for r in rows]
     head = ["method", *(f"{k} [{units[k]}]" if units[k] not in ("1", "fraction") else k for k in METRIC_KEYS), "images"]
     body = [[name, *(float(r["mean"][k]) for k in METRIC_KEYS), r["mean"]["n_images"]] for name, r in zip(names, rows)]
+    return markdown_table(body, digits=digits, header=head)
+
+
+REGION_LABELS = {"all": "all gt", "far": "far from points", "beyond": "beyond the sensor"}
+"""Column titles of :func:`format_region_table`."""
+
+
+def format_region_table(results: dict | Sequence[dict], names: Sequence[str] | None = None, digits: int = 3) -> str:
+    """A Markdown table of RMSE and MAE per region (results of ``evaluate_folder(..., regions=True)``), one row
+    per result, with the number of images that have gt beyond the sensor."""
+    rows = [results] if isinstance(results, dict) else list(results)
+    if not rows or any("regions" not in r for r in rows):
+        raise ValueError("results: expected results of evaluate_folder(..., regions=True)")
+    units = rows[0]["units"]
+    names = list(names) if names is not None else [r["predictor"] for r in rows]
+    head = ["method", *(f"{k} {REGION_LABELS[r]} [{units[k]}]" for r in REGIONS for k in ("rmse", "mae")),
+            "images beyond"]
+    nan = float("nan")
+    body = [[name, *(nan if r["regions"][g] is None else float(r["regions"][g][k]) for g in REGIONS
+                     for k in ("rmse", "mae")),
+             0 if r["regions"]["beyond"] is None else r["regions"]["beyond"]["n_images"]]
+            for name, r in zip(names, rows)]
     return markdown_table(body, digits=digits, header=head)
 
 

@@ -28,11 +28,16 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 import torch
 
-__all__ = ["METRIC_KEYS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "depth_metrics",
-           "aggregate_metrics", "to_units", "unit_labels"]
+__all__ = ["METRIC_KEYS", "REGIONS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "beyond_sensor",
+           "region_masks", "depth_metrics", "region_metrics", "aggregate_metrics", "aggregate_regions", "to_units",
+           "unit_labels"]
 
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae", "abs_rel", "delta1", "delta2", "delta3")
 """The metrics of one image, in this order in tables and JSON."""
+
+REGIONS = ("all", "far", "beyond")
+"""The evaluation regions of :func:`region_masks`: every gt pixel, pixels far from every sparse point, and
+pixels beyond the sensor (above the top measured pixel of their column)."""
 
 _SQUARED = ("rmse", "irmse")  # pooled as root of the weighted mean square
 
@@ -110,6 +115,69 @@ def far_from_points(sparse, radius: float = 5.0) -> np.ndarray:
     if not (s > 0).any():
         return np.ones(s.shape, bool)
     return cv2.distanceTransform((s <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > radius
+
+
+def beyond_sensor(sparse) -> np.ndarray:
+    """(H, W) bool: pixels **above the top measured pixel of their column** -- what a LiDAR whose beams
+    all point below some elevation never sees (the paper's ceiling case, Sec. V-A and Fig. 7).
+
+    For column ``u`` with measured rows ``{v : sparse(v, u) > 0}``, ``top(u) = min v``; a column without a
+    measurement takes ``top`` linearly interpolated between the nearest measured columns on each side
+    (constant beyond the outermost ones), rounded up, so a scan pattern that samples every second column
+    does not make every other column "beyond". A pixel is beyond the sensor when ``v < top(u)``. With no
+    measurement at all, every pixel is. Convention: rows grow downwards, pixel centres at integers.
+
+    >>> s = np.zeros((4, 3), np.float32); s[2, 0] = s[1, 2] = 1.0
+    >>> beyond_sensor(s).astype(int)
+    array([[1, 1, 1],
+           [1, 1, 0],
+           [0, 0, 0],
+           [0, 0, 0]])
+    """
+    s = _as_numpy(sparse, "sparse")
+    if s.ndim != 2:
+        raise ValueError(f"sparse: expected (H, W), got {s.shape}")
+    h, w = s.shape
+    measured = s > 0
+    cols = np.flatnonzero(measured.any(0))
+    if cols.size == 0:
+        return np.ones((h, w), bool)
+    top_measured = measured.argmax(0)[cols].astype(np.float64)
+    top = np.ceil(np.interp(np.arange(w), cols, top_measured) - 1e-9)
+    return np.arange(h)[:, None] < top[None, :]
+
+
+def region_masks(sparse, far_radius: float = 5.0) -> dict[str, np.ndarray]:
+    """``{region: (H, W) bool}`` for :data:`REGIONS`: ``"all"`` (every pixel), ``"far"``
+    (:func:`far_from_points` with ``far_radius`` px) and ``"beyond"`` (:func:`beyond_sensor`). The metrics of a
+    region are those of the ground truth masked by it (:func:`region_metrics`)."""
+    s = _as_numpy(sparse, "sparse")
+    return {"all": np.ones(s.shape, bool), "far": far_from_points(s, far_radius), "beyond": beyond_sensor(s)}
+
+
+def region_metrics(pred, gt, sparse, far_radius: float = 5.0, min_depth: float | None = None,
+                   max_depth: float | None = None) -> dict[str, dict[str, float] | None]:
+    """:func:`depth_metrics` of one image on each region of :func:`region_masks` of its sparse input.
+
+    Args:
+        pred, gt: (H, W) metres, as for :func:`depth_metrics`.
+        sparse: (H, W) the sparse input the prediction was made from (metres, 0 = none).
+        far_radius: pixels farther than this from every sparse point form the ``"far"`` region.
+        min_depth, max_depth: evaluation range on the ground truth.
+
+    Returns:
+        ``{region: metrics}``, ``None`` for a region with no valid ground-truth pixel in this image (e.g. no
+        gt above the top beam); ``"all"`` raises like :func:`depth_metrics` when the image has none.
+    """
+    g = _as_numpy(gt, "gt")
+    out: dict[str, dict[str, float] | None] = {}
+    for name, mask in region_masks(sparse, far_radius).items():
+        if mask.shape != g.shape:
+            raise ValueError(f"sparse has shape {mask.shape} but gt has shape {g.shape}; they must match")
+        g_r = np.where(mask, g, 0.0)
+        has = valid_mask(g_r, min_depth, max_depth).any()
+        out[name] = depth_metrics(pred, g_r, min_depth, max_depth) if has or name == "all" else None
+    return out
 
 
 def depth_metrics(pred, gt, min_depth: float | None = None, max_depth: float | None = None) -> dict[str, float]:
@@ -193,6 +261,18 @@ def aggregate_metrics(per_image: Iterable[Mapping[str, float]], weighting: str =
     out["n_images"] = len(rows)
     if has_n:
         out["n_valid"] = int(sum(int(r["n_valid"]) for r in rows))
+    return out
+
+
+def aggregate_regions(per_image: Iterable[Mapping[str, Mapping[str, float] | None]]) -> dict[str, dict | None]:
+    """Per region, :func:`aggregate_metrics` over the images that have ground truth in it (``None`` where no
+    image has): ``n_images`` then counts those images, so a region's mean never averages in empty images."""
+    rows = list(per_image)
+    names = list(rows[0]) if rows else []
+    out: dict[str, dict | None] = {}
+    for name in names:
+        have = [r[name] for r in rows if r.get(name) is not None]
+        out[name] = aggregate_metrics(have) if have else None
     return out
 
 

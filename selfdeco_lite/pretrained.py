@@ -87,10 +87,10 @@ def evaluation_rooms(root: str | Path) -> list[Path]:
 
 
 def evaluate_rooms(predictors: dict, data: str | Path, far_radius: float = RECIPE["far_radius"]) -> dict:
-    """The card's metrics (:func:`selfdeco_lite.evaluate.evaluate_far`) for each named predictor on ``data``."""
-    from .evaluate import evaluate_far
+    """The card's metrics (:func:`selfdeco_lite.evaluate.evaluate_regions`) for each named predictor on ``data``."""
+    from .evaluate import evaluate_regions
 
-    return evaluate_far(predictors, data, far_radius)
+    return evaluate_regions(predictors, data, far_radius)
 
 
 def export(checkpoint: str | Path, out: str | Path = WEIGHTS) -> Path:

@@ -5,8 +5,8 @@ import importlib
 
 import pytest
 
-MODULES = ["selfdeco_lite.geometry", "selfdeco_lite.warp", "selfdeco_lite.losses", "selfdeco_lite.sparse_conv",
-           "selfdeco_lite.utils"]
+MODULES = ["selfdeco_lite.geometry", "selfdeco_lite.metrics", "selfdeco_lite.warp", "selfdeco_lite.losses",
+           "selfdeco_lite.sparse_conv", "selfdeco_lite.utils"]
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 

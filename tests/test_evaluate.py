@@ -263,3 +263,22 @@ def test_cli_checkpoint_that_is_not_one(tmp_path, capsys):
         _parser().parse_args(["evaluate", str(tmp_path), "--checkpoint", str(ckpt), "--baseline", "nn"])
     with pytest.raises(SystemExit):
         _parser().parse_args(["evaluate", str(tmp_path)])
+
+
+def test_evaluate_folder_regions_match_the_per_image_region_metrics(tiny_sequence):
+    seq = io.read_sequence(tiny_sequence)
+    pred = Recorder()
+    res = ev.evaluate_folder(tiny_sequence, pred, regions=True, far_radius=1.5, progress=False)
+    plain = ev.evaluate_folder(tiny_sequence, pred, progress=False)
+    assert res["regions"]["all"]["rmse"] == pytest.approx(plain["mean"]["rmse"])
+    assert set(res["regions"]) == set(metrics.REGIONS) and res["settings"]["far_radius"] == 1.5
+    expect = [metrics.region_metrics(np.full(f.gt.shape, 5.0), f.gt, f.sparse, 1.5) for f in seq]
+    beyond = [e["beyond"]["rmse"] for e in expect if e["beyond"] is not None]
+    assert res["regions"]["beyond"]["n_images"] == len(beyond)
+    if beyond:
+        assert res["regions"]["beyond"]["rmse"] == pytest.approx(np.mean(beyond))
+    assert res["per_image"][0]["regions"]["all"]["rmse"] == pytest.approx(expect[0]["all"]["rmse"])
+    table = ev.format_region_table([res, res], names=["a", "b"])
+    assert "beyond the sensor" in table and table.count("\n") == 3
+    with pytest.raises(ValueError, match="regions=True"):
+        ev.format_region_table(plain)

@@ -105,3 +105,50 @@ def test_aggregate_errors():
         M.aggregate_metrics([M.depth_metrics(PRED, GT)], weighting="median")
     with pytest.raises(ValueError, match="min_depth"):
         M.depth_metrics(PRED, GT, min_depth=5.0, max_depth=1.0)
+
+
+# ----------------------------------------------------------------------------- regions
+
+
+def test_beyond_sensor_is_above_the_top_measured_pixel_of_each_column():
+    s = np.zeros((10, 6), np.float32)
+    s[6, 0], s[4, 0] = 2.0, 3.0  # column 0: top measured row 4
+    s[8, 2] = 1.0  # column 2: row 8
+    s[2, 5] = 1.0  # column 5: row 2
+    b = M.beyond_sensor(s)
+    top = [4, 6, 8, 6, 4, 2]  # columns 1, 3, 4 interpolate (and round up) between their measured neighbours
+    for u, t in enumerate(top):
+        assert b[:, u].tolist() == [v < t for v in range(10)], u
+    assert not (b & (s > 0)).any(), "a measured pixel is never beyond the sensor"
+    assert M.beyond_sensor(np.zeros((3, 4))).all()
+    edge = np.zeros((5, 7), np.float32)
+    edge[3, 2] = edge[1, 4] = 1.0
+    assert M.beyond_sensor(edge)[:, 0].tolist() == [True, True, True, False, False], "constant past the ends"
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        M.beyond_sensor(np.zeros((1, 3, 4)))
+
+
+def test_beyond_sensor_of_a_lidar_scan_is_the_band_above_the_top_beam():
+    s = np.zeros((40, 30), np.float32)
+    rows = np.arange(18, 40, 3)  # beams from row 18 down, every second column
+    s[np.ix_(rows, np.arange(0, 30, 2))] = 2.0
+    b = M.beyond_sensor(s)
+    assert b[:18].all() and not b[18:].any()
+
+
+def test_region_metrics_score_each_region_and_say_when_one_is_empty():
+    gt = np.full((10, 8), 2.0, np.float32)
+    s = np.zeros_like(gt)
+    s[5:, ::2] = 2.0  # rows 5-9 measured: rows 0-4 are beyond the sensor
+    pred = gt.copy()
+    pred[:5] = 3.0  # 1 m wrong beyond the sensor, exact elsewhere
+    r = M.region_metrics(pred, gt, s, far_radius=2.0)
+    assert set(r) == set(M.REGIONS)
+    assert r["beyond"]["rmse"] == pytest.approx(1.0) and r["beyond"]["n_valid"] == 40
+    assert r["all"]["rmse"] == pytest.approx(np.sqrt(0.5)) and r["all"]["n_valid"] == 80
+    assert r["far"]["n_valid"] == int(M.far_from_points(s, 2.0).sum()) and r["far"]["rmse"] == pytest.approx(1.0)
+    gt_low = np.where(np.arange(10)[:, None] >= 5, gt, 0.0)  # no gt beyond the sensor
+    assert M.region_metrics(pred, gt_low, s)["beyond"] is None
+    agg = M.aggregate_regions([r, M.region_metrics(pred, gt_low, s, far_radius=2.0)])
+    assert agg["all"]["n_images"] == 2 and agg["beyond"]["n_images"] == 1
+    assert agg["beyond"]["rmse"] == pytest.approx(1.0), "an image without gt in a region is not averaged in"

@@ -66,11 +66,11 @@ def test_export_halves_the_weights_and_loads_like_a_trainer_checkpoint(tmp_path,
     np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=2e-2)
 
 
-def test_evaluate_far_scores_the_far_pixels_and_needs_gt(tmp_path, data_root):
+def test_evaluate_regions_scores_the_far_pixels_and_needs_gt(tmp_path, data_root):
     nn = evaluate.make_predictor(baseline="nn")
-    res = evaluate.evaluate_far({"nn": nn}, data_root, far_radius=2.0)["nn"]
+    res = evaluate.evaluate_regions({"nn": nn}, data_root, far_radius=2.0)["nn"]
     whole = evaluate.evaluate_folder(data_root, nn, progress=False)["mean"]
     assert res["images"] == whole["n_images"] and res["rmse"] == pytest.approx(whole["rmse"])
     assert res["rmse_far"] > res["rmse"], "far from the points the fill is worse than on average"
     with pytest.raises(ValueError, match="gt/"):
-        evaluate.evaluate_far({"nn": nn}, tmp_path)
+        evaluate.evaluate_regions({"nn": nn}, tmp_path)
