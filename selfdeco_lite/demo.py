@@ -7,7 +7,7 @@ trained model and the classical baselines on the held-out sequences -> figures. 
 
     OUT/data/{train,val}/seq_*/   sequence folders (+ the PnP pose cache)
     OUT/run/                      checkpoint.pt, config.json, log.csv, curves.png
-    OUT/figures/*.png             inputs, prediction vs baselines vs ground truth, training curves
+    OUT/figures/*.png             inputs, prediction vs baselines vs ground truth, their errors, training curves
     OUT/metrics.md                the metrics tables (also metrics.json)
 """
 
@@ -117,15 +117,19 @@ def _pose_stage(seqs: list[Path], progress: bool) -> dict:
             "rot_median_deg": st.rot_median_deg, "trans_median_cm": 100 * st.trans_median_m}
 
 
-def _prediction_figure(val_dir: Path, predictors: dict, index: int = 4):
+def _prediction_figures(val_dir: Path, predictors: dict, index: int = 4):
+    """Depth of every method next to the input and gt, and their error maps; the dashed line bounds the region
+    beyond the sensor (above the top measured pixel of each column)."""
     seq = io.read_sequence(val_dir)
     f = seq.frame(min(index, len(seq) - 1))
     lo, hi = viz.depth_range(f.gt)
-    panels = [("rgb", f.rgb), ("sparse input", viz.overlay_sparse(f.rgb, f.sparse, lo, hi))]
-    for name, pred in predictors.items():
-        panels.append((name, pred(f.rgb, f.sparse, seq.K)))
-    panels.append(("ground truth", f.gt))
-    return viz.depth_panels(panels, vmin=lo, vmax=hi, ncols=len(panels), panel_width=2.4)
+    preds = {name: np.asarray(pred(f.rgb, f.sparse, seq.K), np.float32) for name, pred in predictors.items()}
+    panels = [("rgb", f.rgb), ("sparse input", viz.overlay_sparse(f.rgb, f.sparse, lo, hi)),
+              *preds.items(), ("ground truth", f.gt)]
+    depth = viz.depth_panels(panels, vmin=lo, vmax=hi, ncols=len(panels), panel_width=2.4)
+    err = [(f"|{name} - gt|", np.where(f.gt > 0, np.abs(p - f.gt), np.nan)) for name, p in preds.items()]
+    errors = viz.error_panels(err, ncols=len(err), panel_width=2.4)
+    return viz.mark_sensor_top(depth, f.sparse, skip=1), viz.mark_sensor_top(errors, f.sparse)
 
 
 def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int = DEMO_TRAIN_STEPS) -> dict:
@@ -178,15 +182,20 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
                   "IP-Basic": make_predictor(baseline="ipbasic", max_depth=synthetic.DEFAULT_MAX_DEPTH)}
     evals = []
     for name, pred in predictors.items():
-        res = evaluate_folder(data / "val", pred, progress=False)
-        evals.append({"method": name, **{k: res["mean"][k] for k in ("rmse", "mae", "abs_rel", "delta1")}})
+        res = evaluate_folder(data / "val", pred, progress=False, regions=True)
+        reg = res["regions"]
+        evals.append({"method": name, **{k: res["mean"][k] for k in ("rmse", "mae", "abs_rel", "delta1")},
+                      "rmse_far": reg["far"]["rmse"] if reg["far"] else float("nan"),
+                      "rmse_beyond": reg["beyond"]["rmse"] if reg["beyond"] else float("nan"),
+                      "mae_beyond": reg["beyond"]["mae"] if reg["beyond"] else float("nan")})
 
     _log(progress, "[7/7] figures")
     figs = [viz.save_figure(_frames_figure(io.read_sequence(p)),
                             out / "figures" / f"{p.parent.name}_{p.name}_inputs.png")
             for p in train_paths[:1] + val_paths[:1]]
-    figs.append(viz.save_figure(_prediction_figure(val_paths[0], predictors),
-                                out / "figures" / "prediction_vs_baselines.png"))
+    depth_fig, error_fig = _prediction_figures(val_paths[0], predictors)
+    figs.append(viz.save_figure(depth_fig, out / "figures" / "prediction_vs_baselines.png"))
+    figs.append(viz.save_figure(error_fig, out / "figures" / "prediction_errors.png"))
     figs.append(viz.save_figure(viz.training_curves(run / "log.csv"), out / "figures" / "training_curves.png"))
 
     metrics = {"sequences": rows, "poses": poses, "training": {"steps": trainer.step, "seconds": train_s,
@@ -201,7 +210,10 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
           "## Relative poses (XFeat + PnP-RANSAC, training sequences, against poses.txt)", "", _table([poses]), "",
           f"## Training: {trainer.step} steps in {train_s:.0f} s on the CPU", "",
           "## Depth completion on the held-out sequences (metres, delta1 in %, mean over images)", "",
-          _table(evals), "", f"Total time: {metrics['total_seconds']:.1f} s.", ""]
+          _table(evals), "",
+          "`rmse_far`: pixels farther than 5 px from every LiDAR point; `rmse_beyond` / `mae_beyond`: pixels",
+          "beyond the sensor, above the top LiDAR point of their column (the dashed line in the figures), where",
+          "only the images can say anything.", "", f"Total time: {metrics['total_seconds']:.1f} s.", ""]
     md += [f"![{f}]({f})" for f in metrics["figures"]]
     with io.atomic_write(out / "metrics.md") as tmp:
         tmp.write_text("\n".join(md) + "\n")

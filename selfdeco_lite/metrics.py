@@ -28,9 +28,9 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 import torch
 
-__all__ = ["METRIC_KEYS", "REGIONS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "beyond_sensor",
-           "region_masks", "depth_metrics", "region_metrics", "aggregate_metrics", "aggregate_regions", "to_units",
-           "unit_labels"]
+__all__ = ["METRIC_KEYS", "REGIONS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "sensor_top",
+           "beyond_sensor", "region_masks", "depth_metrics", "region_metrics", "aggregate_metrics",
+           "aggregate_regions", "to_units", "unit_labels"]
 
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae", "abs_rel", "delta1", "delta2", "delta3")
 """The metrics of one image, in this order in tables and JSON."""
@@ -117,22 +117,13 @@ def far_from_points(sparse, radius: float = 5.0) -> np.ndarray:
     return cv2.distanceTransform((s <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > radius
 
 
-def beyond_sensor(sparse) -> np.ndarray:
-    """(H, W) bool: pixels **above the top measured pixel of their column** -- what a LiDAR whose beams
-    all point below some elevation never sees (the paper's ceiling case, Sec. V-A and Fig. 7).
+def sensor_top(sparse) -> np.ndarray:
+    """(W,) int: per column ``u``, the first row that is *not* beyond the sensor (see :func:`beyond_sensor`).
 
-    For column ``u`` with measured rows ``{v : sparse(v, u) > 0}``, ``top(u) = min v``; a column without a
-    measurement takes ``top`` linearly interpolated between the nearest measured columns on each side
-    (constant beyond the outermost ones), rounded up, so a scan pattern that samples every second column
-    does not make every other column "beyond". A pixel is beyond the sensor when ``v < top(u)``. With no
-    measurement at all, every pixel is. Convention: rows grow downwards, pixel centres at integers.
-
-    >>> s = np.zeros((4, 3), np.float32); s[2, 0] = s[1, 2] = 1.0
-    >>> beyond_sensor(s).astype(int)
-    array([[1, 1, 1],
-           [1, 1, 0],
-           [0, 0, 0],
-           [0, 0, 0]])
+    ``top(u) = min {v : sparse(v, u) > 0}`` for a measured column; a column without a measurement takes
+    ``top`` linearly interpolated between the nearest measured columns on each side (constant beyond the
+    outermost ones), rounded up, so a scan pattern that samples every second column does not make every
+    other column "beyond". With no measurement at all, ``top = H`` everywhere.
     """
     s = _as_numpy(sparse, "sparse")
     if s.ndim != 2:
@@ -141,9 +132,28 @@ def beyond_sensor(sparse) -> np.ndarray:
     measured = s > 0
     cols = np.flatnonzero(measured.any(0))
     if cols.size == 0:
-        return np.ones((h, w), bool)
+        return np.full(w, h, dtype=np.int64)
     top_measured = measured.argmax(0)[cols].astype(np.float64)
-    top = np.ceil(np.interp(np.arange(w), cols, top_measured) - 1e-9)
+    return np.ceil(np.interp(np.arange(w), cols, top_measured) - 1e-9).astype(np.int64)
+
+
+def beyond_sensor(sparse) -> np.ndarray:
+    """(H, W) bool: pixels **above the top measured pixel of their column** -- what a LiDAR whose beams
+    all point below some elevation never sees (the paper's ceiling case, Sec. V-A and Fig. 7).
+
+    A pixel ``(u, v)`` is beyond the sensor when ``v < top(u)`` (:func:`sensor_top`: the top measured row,
+    interpolated across columns without a measurement). With no measurement at all, every pixel is.
+    Convention: rows grow downwards, pixel centres at integers.
+
+    >>> s = np.zeros((4, 3), np.float32); s[2, 0] = s[1, 2] = 1.0
+    >>> beyond_sensor(s).astype(int)
+    array([[1, 1, 1],
+           [1, 1, 0],
+           [0, 0, 0],
+           [0, 0, 0]])
+    """
+    top = sensor_top(sparse)
+    h = _as_numpy(sparse, "sparse").shape[0]
     return np.arange(h)[:, None] < top[None, :]
 
 

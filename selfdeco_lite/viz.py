@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 __all__ = ["colorize_depth", "overlay_sparse", "depth_panels", "error_panels", "save_figure", "depth_range",
-           "training_curves", "imshow_values"]
+           "training_curves", "imshow_values", "mark_sensor_top"]
 
 INVALID_GREY = np.array([0.5, 0.5, 0.5])
 
@@ -144,6 +144,20 @@ def error_panels(panels: Sequence[tuple[str, np.ndarray]], vmax: float | None = 
     """
     return depth_panels(panels, vmin=0.0, vmax=vmax, ncols=ncols, panel_width=panel_width, label=label, cmap=cmap,
                         zero_invalid=False)
+
+
+def mark_sensor_top(fig: Figure, sparse: np.ndarray, skip: int = 0, color: str = "white") -> Figure:
+    """Draw the boundary of the region beyond the sensor (:func:`selfdeco_lite.metrics.sensor_top`: above the
+    top measured pixel of each column) as a dashed line on every image panel of ``fig`` after the first
+    ``skip``; returns ``fig``. Pixel centres at integers: the line runs half a pixel above row ``top(u)``."""
+    from .metrics import sensor_top
+
+    top = sensor_top(sparse) - 0.5
+    u = np.arange(top.size)
+    for ax in [a for a in fig.axes if a.images][skip:]:
+        ax.plot(u, top, ls="--", lw=0.9, color=color)
+        ax.set_xlim(-0.5, top.size - 0.5), ax.set_ylim(sparse.shape[0] - 0.5, -0.5)
+    return fig
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:

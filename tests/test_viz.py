@@ -133,3 +133,15 @@ def test_depth_panels_of_overlays_only_get_a_colorbar_for_the_given_range():
     assert len(viz.depth_panels([("rgb", rgb)], colorbar=False).axes) == 1
     with pytest.raises(ValueError, match="vmin and vmax"):
         viz.depth_panels([("rgb", rgb)], colorbar=True)
+
+
+def test_mark_sensor_top_draws_the_boundary_half_a_pixel_above_the_top_point():
+    sparse = np.zeros((12, 16), np.float32)
+    sparse[7, ::2] = 2.0
+    sparse[5, 4] = 2.0
+    fig = viz.depth_panels([("a", np.ones((12, 16))), ("b", np.ones((12, 16)))])
+    viz.mark_sensor_top(fig, sparse, skip=1)
+    panels = [a for a in fig.axes if a.images]
+    assert len(panels[0].lines) == 0 and len(panels[1].lines) == 1
+    y = panels[1].lines[0].get_ydata()
+    assert y[4] == 4.5 and y[0] == 6.5 and y[3] == 5.5, "column 3 interpolates between rows 7 and 5"
