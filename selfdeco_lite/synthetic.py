@@ -1,7 +1,8 @@
 """Tiny synthetic indoor sequences with exact ground truth, rendered by NumPy ray casting.
 Notebook: 01_lidar_projection.
 
-A room (textured walls and floor, a **textureless ceiling**), textured furniture boxes and one
+A room (textured walls and floor, a **textureless ceiling** -- or, with ``ceiling="textured"``, a ceiling
+with tiles, lamps and vents), textured furniture boxes and one
 **moving object** (an upright textured cylinder: the "moving person"), lit by a fixed point light with
 Lambertian, view-independent shading (so brightness constancy holds everywhere except where the scene
 itself moves). A handheld-like camera with smooth 6-DoF motion (yaw sweeps, looking up at the ceiling,
@@ -27,12 +28,15 @@ import numpy as np
 from .geometry import accumulate_sweeps, lidar_to_sparse_depth
 from .io import SequenceWriter, atomic_write
 
-__all__ = ["LidarConfig", "SynthConfig", "Scene", "SyntheticSequence", "default_T_cam_lidar",
+__all__ = ["CEILINGS", "LidarConfig", "SynthConfig", "Scene", "SyntheticSequence", "default_T_cam_lidar",
            "make_scene", "make_world", "generate_sequence", "write_synthetic", "write_synthetic_dataset",
            "intrinsics_for"]
 
 _EPS = 1e-6
-CEILING_ID = 5  # material id of the textureless ceiling
+CEILING_ID = 5  # material id of the ceiling
+CEILINGS = ("plain", "textured")
+"""Ceiling styles: ``plain`` (uniform albedo: the images say nothing there) or ``textured`` (tiles, lamps,
+vents: something for the photometric term to hold on to where the LiDAR is blind)."""
 DEFAULT_MAX_DEPTH = 10.0  # metres: every synthetic room fits (diagonal < 10 m); the model's and baselines' cap
 _INF = np.inf
 
@@ -92,6 +96,7 @@ class SynthConfig:
     n_boxes: int = 4
     moving_object: bool = True
     motion_speed: float = 2.0  # time scale of the camera motion (see make_world)
+    ceiling: str = "plain"  # CEILINGS: plain (textureless) or textured
     lidar: LidarConfig = field(default_factory=LidarConfig)
 
 
@@ -149,6 +154,18 @@ def _make_texture(rng: np.random.Generator, size: int, kind: str) -> np.ndarray:
         grout = ((np.arange(size) % period) < 2)
         tex[grout, :, :] *= 0.6
         tex[:, grout, :] *= 0.6
+    if kind == "ceiling":  # pale acoustic tiles, lamps and vents
+        tex = 0.78 + 0.12 * (tex - tex.mean()) / max(float(np.ptp(tex)), 1e-12)
+        period = size // 4
+        grid = (np.arange(size) % period) < 2
+        tex[grid, :, :] *= 0.72
+        tex[:, grid, :] *= 0.72
+        for _ in range(int(rng.integers(3, 6))):
+            x0, y0 = rng.integers(0, size - size // 6, 2)
+            w, h = rng.integers(size // 12, size // 6, 2)
+            bright = rng.random() < 0.6
+            c = (0.98, 0.97, 0.9) if bright else tuple(float(x) for x in 0.3 * _palette(rng, 1)[0])
+            cv2.rectangle(tex, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)), c, -1, cv2.LINE_AA)
     return np.clip(tex, 0, 1).astype(np.float32)
 
 
@@ -188,12 +205,15 @@ class Scene:
 
     TEXELS_PER_M = 64.0
 
-    def __init__(self, rng: np.random.Generator, n_boxes: int, moving_object: bool):
+    def __init__(self, rng: np.random.Generator, n_boxes: int, moving_object: bool,
+                 ceiling_rng: np.random.Generator | None = None):
         self.room_lo = np.array([-rng.uniform(2.5, 3.5), -rng.uniform(2.5, 3.0), 0.0])
         self.room_hi = np.array([rng.uniform(2.5, 3.5), rng.uniform(3.0, 4.5), rng.uniform(2.6, 3.2)])
         self.material_names = ["wall x-", "wall x+", "wall y-", "wall y+", "floor", "ceiling"]
         self.textures: list[np.ndarray | None] = [_make_texture(rng, 256, "wall") for _ in range(4)]
-        self.textures += [_make_texture(rng, 256, "floor"), None]
+        # a textured ceiling draws from its own generator, so the rest of the room is the same with either ceiling
+        ceiling = None if ceiling_rng is None else _make_texture(ceiling_rng, 256, "ceiling")
+        self.textures += [_make_texture(rng, 256, "floor"), ceiling]
         self.ceiling_albedo = np.array([0.82, 0.82, 0.80])
         self.boxes: list[tuple[np.ndarray, np.ndarray]] = []
         for i in range(n_boxes):
@@ -367,9 +387,16 @@ class Scene:
         return dirs_l[keep] * r[keep, None]
 
 
-def make_scene(seed: int, n_boxes: int = 4, moving_object: bool = True) -> Scene:
-    """A random room, deterministic in ``seed``."""
-    return Scene(np.random.default_rng(seed), n_boxes=n_boxes, moving_object=moving_object)
+def _ceiling_rng(seed: int, ceiling: str) -> np.random.Generator | None:
+    if ceiling not in CEILINGS:
+        raise ValueError(f"ceiling: expected one of {CEILINGS}, got {ceiling!r}")
+    return np.random.default_rng([seed, 7]) if ceiling == "textured" else None
+
+
+def make_scene(seed: int, n_boxes: int = 4, moving_object: bool = True, ceiling: str = "plain") -> Scene:
+    """A random room, deterministic in ``seed``; ``ceiling`` one of :data:`CEILINGS`."""
+    return Scene(np.random.default_rng(seed), n_boxes=n_boxes, moving_object=moving_object,
+                 ceiling_rng=_ceiling_rng(seed, ceiling))
 
 
 # ----------------------------------------------------------------------------- camera motion
@@ -413,19 +440,21 @@ class _Trajectory:
         return T
 
 
-def make_world(seed: int, n_boxes: int = 4, moving_object: bool = True, motion_speed: float = 2.0):
+def make_world(seed: int, n_boxes: int = 4, moving_object: bool = True, motion_speed: float = 2.0,
+               ceiling: str = "plain"):
     """The scene and the camera trajectory of :func:`generate_sequence` with this seed.
 
     ``motion_speed`` scales the camera's time (2.0: a few centimetres and degrees between frames at
     10 fps, like handheld video subsampled as the paper subsamples NYUv2, see ``benchmarks/README.md``;
-    the moving object keeps its own speed).
+    the moving object keeps its own speed). ``ceiling``: :data:`CEILINGS` (the rest of the room, the
+    trajectory and the LiDAR scan are the same with either).
 
     Returns:
         ``(scene, trajectory)`` where ``trajectory(time_s) -> (4, 4) T_world_cam`` is defined at any
         time (also between frames, e.g. for LiDAR sweeps or a higher frame rate).
     """
     rng = np.random.default_rng(seed)
-    scene = Scene(rng, n_boxes=n_boxes, moving_object=moving_object)
+    scene = Scene(rng, n_boxes=n_boxes, moving_object=moving_object, ceiling_rng=_ceiling_rng(seed, ceiling))
     return scene, _Trajectory(rng, scene, speed=motion_speed)
 
 
@@ -443,7 +472,7 @@ class SyntheticSequence:
     K: np.ndarray  # (3, 3)
     T_cam_lidar: np.ndarray  # (4, 4)
     moving_mask: np.ndarray  # (N, H, W) bool, pixels of the moving object
-    ceiling_mask: np.ndarray  # (N, H, W) bool, pixels of the textureless ceiling
+    ceiling_mask: np.ndarray  # (N, H, W) bool, pixels of the ceiling
     timestamps: np.ndarray  # (N,) seconds
     config: SynthConfig
 
@@ -465,7 +494,7 @@ def generate_sequence(cfg: SynthConfig | None = None, **overrides) -> SyntheticS
     if isinstance(cfg.lidar, dict):
         cfg.lidar = LidarConfig(**cfg.lidar)
     _check_config(cfg)
-    scene, traj = make_world(cfg.seed, cfg.n_boxes, cfg.moving_object, cfg.motion_speed)
+    scene, traj = make_world(cfg.seed, cfg.n_boxes, cfg.moving_object, cfg.motion_speed, cfg.ceiling)
     noise_rng = np.random.default_rng([cfg.seed, 1])
     K = intrinsics_for(cfg.width, cfg.height, cfg.hfov_deg)
     T_cam_lidar = np.asarray(cfg.lidar.T_cam_lidar, dtype=np.float64)

@@ -267,3 +267,20 @@ def test_write_synthetic_dataset(tmp_path):
     assert not np.array_equal(a, b)
     meta = [json.loads((p / "meta.json").read_text())["config"]["seed"] for p in paths]
     assert meta == [5, 6]
+
+
+def test_textured_ceiling_changes_only_the_ceiling_and_gives_it_texture():
+    plain = synthetic.generate_sequence(frames=4, seed=7, width=64, height=48)
+    tex = synthetic.generate_sequence(frames=4, seed=7, width=64, height=48, ceiling="textured")
+    for name in ("sparse", "gt", "poses", "ceiling_mask"):
+        np.testing.assert_array_equal(getattr(plain, name), getattr(tex, name), err_msg=name)
+    ceil = plain.ceiling_mask
+    assert ceil.mean() > 0.2, "seed 7 looks at the ceiling"
+    shifts = [(1, 1), (-1, 1), (1, 2), (-1, 2)]  # the 4-neighbours (supersampled pixels mix across an edge)
+    inner = np.logical_and.reduce([ceil, *(np.roll(ceil, k, a) for k, a in shifts)])
+    outside = ~np.logical_or.reduce([ceil, *(np.roll(ceil, k, a) for k, a in shifts)])
+    np.testing.assert_array_equal(plain.rgb[outside], tex.rgb[outside])
+    grad = lambda rgb: np.abs(np.diff(rgb.astype(np.float64).mean(-1), axis=2))[inner[..., 1:]].mean()  # noqa: E731
+    assert grad(tex.rgb) > 2 * grad(plain.rgb), "the textured ceiling has edges for the photometric term"
+    with pytest.raises(ValueError, match="ceiling"):
+        synthetic.generate_sequence(frames=1, width=16, height=12, ceiling="wood")
