@@ -1,17 +1,26 @@
-"""The project's Table I on real frames: each lever / variant trained for a fixed CPU budget, next to the fills.
+"""The project's Table I on real frames: fills, the CPU recipe, its lambda_p = 0 ablation and the levers, per region.
 
-    python benchmarks/real_bench.py --data TRAIN --val-data VAL                 # the CPU recipe, 300 s
-    python benchmarks/real_bench.py --data TRAIN --val-data VAL --budget 600 --runs recipe holdout paper-net
-    python benchmarks/real_bench.py --data TRAIN --val-data VAL --runs 1e-1d 2e-1d 2es-1d 2es-1dp
+    python benchmarks/real_bench.py --data TRAIN --val-data VAL                          # recipe + no-photo, 3 seeds
+    python benchmarks/real_bench.py --data TRAIN --val-data VAL --pattern lidar --budget 1500
+    python benchmarks/real_bench.py --data TRAIN --val-data VAL --runs recipe free-outside smooth-0.01 --seeds 0
 
-``TRAIN`` is a folder of sequence folders with a PnP pose cache (``python -m selfdeco_lite poses TRAIN``);
-``VAL`` holds sequence folders with ``gt/`` that training never sees (e.g. frames 0-209 of the real indoor
-video for training, 210-279 for validation). Every run trains self-supervised (PnP poses, no gt) with the
-CPU recipe plus the run's overrides (see ``RUNS``) for ``--budget`` seconds, then reports on ``VAL``:
-RMSE / MAE / delta1 (metres, mean over images), RMSE on pixels farther than ``--far`` px from every sparse
-point (where a blob or lattice artefact would show), and the ratio of RMSE to the nearest fill's, next to
-the nearest, linear and IP-Basic fills; plus training images/s. Figures (prediction, fill, gt, error maps
-for one validation frame) go to ``--out``.
+``TRAIN`` is a folder of sequence folders (with ``gt/`` when ``--pattern`` resamples them; training itself never
+reads gt); ``VAL`` holds sequence folders with ``gt/`` that training never sees (e.g. frames 0-209 of the real
+indoor video for training, 210-279 for validation).
+
+``--pattern`` chooses the sparse input: ``given`` (the folders' own ``sparse/``), ``uniform`` (``--points``
+pixels drawn uniformly from the gt, the NYUv2 protocol) or ``lidar`` (a virtual multi-beam LiDAR at the camera,
+``--beams`` over ``--elevation`` degrees, every ``--column-step`` columns; nothing above the top beam). The
+resampled folders go to ``OUT/data/PATTERN/{train,val}`` and the PnP pose cache of the training folders is
+computed there (offsets of every run), once.
+
+Every run trains self-supervised (PnP poses, no gt) with the CPU recipe plus the run's overrides (``RUNS``) for
+``--budget`` seconds per seed, then is scored on ``VAL`` in three regions (metres, means over images): every gt
+pixel, pixels farther than ``--far`` px from every sparse point, and pixels **beyond the sensor** (above the top
+measured pixel of their column). Each region's RMSE is divided by the **best** classical fill's RMSE in that
+region (nearest, linear, IP-Basic), and, where the run ``no-photo`` is in the table, by its RMSE too. Seeds give
+mean +- standard deviation. Finished runs are kept (``OUT/<run>_s<seed>/result.json``) and reused, so an
+interrupted benchmark continues where it stopped; ``--fresh`` retrains.
 """
 
 from __future__ import annotations
@@ -30,10 +39,13 @@ from selfdeco_lite.utils import markdown_table
 
 RUNS: dict[str, dict] = {
     "recipe": {},
-    "holdout": {"holdout": (0.1, 0.4), "lambda_d": 1e-2},
-    "free-outside": {"outside_bound": None, "init_depth": 3.0, "prior_reach": 0.15},
     "no-photo": {"lambda_p": 0.0},
-    "lambda-d-1e-3": {"lambda_d": 1e-3},
+    "free-outside": {"outside_bound": None, "init_depth": 3.0},
+    "smooth-0.01": {"lambda_s": 0.01},
+    "smooth-0.001": {"lambda_s": 0.001},
+    "offsets-2": {"offsets": (-2, 2)},
+    "offsets-3": {"offsets": (-3, 3)},
+    "holdout": {"holdout": (0.1, 0.4), "lambda_d": 1e-2},
     "lambda-d-3e-2": {"lambda_d": 3e-2},
     "nearest-prior": {"prior": "nearest"},
     "no-full-res": {"full_res": False},
@@ -43,73 +55,143 @@ RUNS: dict[str, dict] = {
 }
 """Run name -> :class:`selfdeco_lite.train.TrainConfig` overrides on top of the CPU recipe."""
 
-
-def score(predictor, val: Path, radius: float) -> dict:
-    """Mean metrics over every validation frame, and RMSE on the pixels far from the sparse points."""
-    m = evaluate.evaluate_regions({"run": predictor}, val, radius)["run"]
-    return {k: m[k] for k in ("rmse", "mae", "delta1", "rmse_far")}
+FILLS = {"nearest fill": "nn", "linear fill": "linear", "IP-Basic": "ipbasic"}
+REGION_KEYS = (("all", "rmse"), ("far", "rmse_far"), ("beyond", "rmse_beyond"))
 
 
-def figure(predictor_model, baseline, val: Path, path: Path) -> None:
-    """Prediction, fill and gt, and both error maps, on the middle validation frame (shared colour ranges)."""
+def prepare(args: argparse.Namespace, offsets: set[int]) -> tuple[Path, Path]:
+    """The training and validation folders of ``--pattern``, resampled once; the training folders' pose cache."""
+    from selfdeco_lite.pose_cache import precompute_poses
+
+    if args.pattern == "given":
+        train_dir, val_dir = args.data, args.val_data
+    else:
+        from selfdeco_lite import sparsify
+
+        base = args.out / "data" / args.pattern
+        kw = ({"points": args.points} if args.pattern == "uniform" else
+              {"beams": args.beams, "elevation": tuple(args.elevation), "column_step": args.column_step})
+        train_dir, val_dir = base / "train", base / "val"
+        for src, dst in ((args.data, train_dir), (args.val_data, val_dir)):
+            if not dst.is_dir():
+                sparsify.sparsify_dataset(src, dst, pattern=args.pattern, seed=args.seed_data, **kw)
+    precompute_poses(train_dir, offsets=sorted(offsets), progress=False)
+    return train_dir, val_dir
+
+
+def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argparse.Namespace, extra: dict) -> dict:
+    """Train one run for one seed (or reuse its result) and score it per region."""
+    out = args.out / f"{args.pattern}_{name}{args.tag}_s{seed}"
+    done = out / "result.json"
+    if done.is_file() and not args.fresh:
+        return json.loads(done.read_text())
+    overrides = {**RUNS[name], **extra}
+    cfg = train.load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None],
+                            data=str(train_dir), out=str(out), time_limit=args.budget, steps=10**9,
+                            checkpoint_every=10**9, progress=False, seed=seed, **overrides)
+    tr = train.Trainer(cfg)
+    t0 = time.perf_counter()
+    tr.fit()
+    seconds = time.perf_counter() - t0
+    res = {"run": name, "seed": seed, "steps": tr.step, "images_per_s": tr.step * cfg.batch_size / seconds,
+           **evaluate.evaluate_regions({"run": ModelPredictor(out / "checkpoint.pt")}, val_dir, args.far)["run"]}
+    with io.atomic_write(done) as tmp:
+        tmp.write_text(json.dumps(res, indent=1))
+    return res
+
+
+def figure(checkpoint: Path, val_dir: Path, path: Path) -> None:
+    """Input, linear fill, model and gt on the middle validation frame (one depth range), and both error maps;
+    the dashed line bounds the region beyond the sensor."""
     from selfdeco_lite import viz
 
-    seq = io.read_sequence(io.find_sequences(val)[0])
+    seq = io.read_sequence(io.find_sequences(val_dir)[0])
     f = seq.frame(len(seq) // 2)
-    pred = evaluate.predict(predictor_model, f.rgb, f.sparse, seq.K)
-    fill = evaluate.predict(baseline, f.rgb, f.sparse, seq.K)
+    model = evaluate.predict(ModelPredictor(checkpoint), f.rgb, f.sparse, seq.K)
+    fill = evaluate.predict(evaluate.make_predictor(baseline="linear"), f.rgb, f.sparse, seq.K)
+    lo, hi = viz.depth_range(f.gt)
     gt = np.where(f.gt > 0, f.gt, np.nan)
     err = lambda d: np.where(f.gt > 0, np.abs(d - f.gt), np.nan)  # noqa: E731
-    viz.save_figure(viz.depth_panels([("rgb", f.rgb), ("nearest fill", fill), ("model", pred), ("gt", gt)]), path)
-    viz.save_figure(viz.error_panels([("|fill - gt|", err(fill)), ("|model - gt|", err(pred))], vmax=0.5),
-                    path.with_name(path.stem + "_error.png"))
+    depth = viz.depth_panels([("sparse input", viz.overlay_sparse(f.rgb, f.sparse, lo, hi)), ("linear fill", fill),
+                              ("model", model), ("gt", gt)], vmin=lo, vmax=hi)
+    errors = viz.error_panels([("|linear fill - gt|", err(fill)), ("|model - gt|", err(model))])
+    viz.save_figure(viz.mark_sensor_top(depth, f.sparse), path)
+    viz.save_figure(viz.mark_sensor_top(errors, f.sparse), path.with_name(path.stem + "_error.png"))
+
+
+def summarise(results: list[dict], fills: dict[str, dict]) -> list[dict]:
+    """One row per run: mean +- std over seeds per region, the ratio to the best fill and to ``no-photo``."""
+    best = {key: min(f[key] for f in fills.values()) for _, key in REGION_KEYS}
+    runs = list(dict.fromkeys(r["run"] for r in results))
+    mean = {run: {key: float(np.mean([r[key] for r in results if r["run"] == run])) for _, key in REGION_KEYS}
+            for run in runs}
+    rows = []
+    for name, f in fills.items():
+        rows.append({"method": name, "seeds": "-", "steps": "-", "img/s": "-",
+                     **{f"{reg} rmse": f"{f[key]:.3f}" for reg, key in REGION_KEYS},
+                     **{f"{reg} / best fill": f"{f[key] / best[key]:.3f}" for reg, key in REGION_KEYS}})
+    for run in runs:
+        rs = [r for r in results if r["run"] == run]
+        row = {"method": run, "seeds": len(rs), "steps": int(np.mean([r["steps"] for r in rs])),
+               "img/s": f"{np.mean([r['images_per_s'] for r in rs]):.2f}"}
+        for reg, key in REGION_KEYS:
+            v = np.array([r[key] for r in rs])
+            row[f"{reg} rmse"] = f"{v.mean():.3f} +- {v.std():.3f}" if len(v) > 1 else f"{v.mean():.3f}"
+        for reg, key in REGION_KEYS:
+            row[f"{reg} / best fill"] = f"{mean[run][key] / best[key]:.3f}"
+        if "no-photo" in mean:
+            for reg, key in REGION_KEYS:
+                row[f"{reg} / no-photo"] = f"{mean[run][key] / mean['no-photo'][key]:.3f}"
+        rows.append(row)
+    return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, required=True, help="training sequence folders (with a PnP pose cache)")
+    ap.add_argument("--data", type=Path, required=True, help="training sequence folders (gt/ needed by --pattern)")
     ap.add_argument("--val-data", type=Path, required=True, help="held-out sequence folders with gt/")
-    ap.add_argument("--runs", nargs="+", default=["recipe"], choices=sorted(RUNS))
-    ap.add_argument("--budget", type=float, default=300.0, help="training seconds per run (default 300)")
-    ap.add_argument("--far", type=float, default=5.0, help="radius in px for the far-from-points RMSE (default 5)")
-    ap.add_argument("--out", type=Path, default=Path("runs/real_bench"), help="run folders and figures")
+    ap.add_argument("--pattern", choices=("given", "uniform", "lidar"), default="given",
+                    help="sparse input: the folders' own, uniform gt samples, or a virtual LiDAR (default given)")
+    ap.add_argument("--points", type=int, default=500, help="uniform: points per frame (default 500)")
+    ap.add_argument("--beams", type=int, default=16, help="lidar: beams (default 16)")
+    ap.add_argument("--elevation", type=float, nargs=2, default=(-31.0, -1.0), metavar=("LO", "HI"),
+                    help="lidar: lowest and highest beam elevation, degrees (default -31 -1)")
+    ap.add_argument("--column-step", type=int, default=2, help="lidar: sample every N-th column (default 2)")
+    ap.add_argument("--seed-data", type=int, default=0, help="uniform: seed of the point draws (default 0)")
+    ap.add_argument("--runs", nargs="+", default=["recipe", "no-photo"], choices=sorted(RUNS))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default 0 1 2)")
+    ap.add_argument("--budget", type=float, default=300.0, help="training seconds per run and seed (default 300)")
+    ap.add_argument("--far", type=float, default=5.0, help="radius in px of the far-from-points region (default 5)")
+    ap.add_argument("--out", type=Path, default=Path("runs/real_bench"), help="data, run folders, figures, results")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                     help="extra TrainConfig overrides for every run, JSON values, sizes (H, W) "
                          "(e.g. lambda_p=0 crop=[96,128])")
     ap.add_argument("--tag", default="", help="suffix of the run folders")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fresh", action="store_true", help="retrain runs that have a result already")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
-
-    rows = []
-    for name in ("nn", "linear", "ipbasic"):
-        pred = evaluate.make_predictor(baseline=name, max_depth=10.0)
-        rows.append({"method": name, "img/s": "-", "steps": "-", **score(pred, args.val_data, args.far)})
-        print(rows[-1], flush=True)
-    nn_rmse = rows[0]["rmse"]
     extra = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    offsets = {o for run in args.runs for o in {**RUNS[run], **extra}.get("offsets", train.CPU_RECIPE["offsets"])}
+    train_dir, val_dir = prepare(args, offsets)
+
+    fills = evaluate.evaluate_regions({name: evaluate.make_predictor(baseline=b, max_depth=10.0)
+                                       for name, b in FILLS.items()}, val_dir, args.far)
+    results = []
     for run in args.runs:
-        out = args.out / (run + args.tag)
-        overrides = {**RUNS[run], **extra}
-        cfg = train.load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None],
-                                data=str(args.data), out=str(out), time_limit=args.budget, steps=10**9,
-                                checkpoint_every=10**9, progress=False, seed=args.seed, **overrides)
-        tr = train.Trainer(cfg)
-        t0 = time.perf_counter()
-        tr.fit()
-        speed = tr.step * cfg.batch_size / (time.perf_counter() - t0)
-        predictor = ModelPredictor(out / "checkpoint.pt")
-        rows.append({"method": run + args.tag, "img/s": f"{speed:.1f}", "steps": tr.step,
-                     **score(predictor, args.val_data, args.far)})
-        print(rows[-1], flush=True)
-        figure(predictor, evaluate.make_predictor(baseline="nn"), args.val_data, out / "val_frame.png")
-    for r in rows:
-        r["/ nn"] = r["rmse"] / nn_rmse
-    (args.out / "results.json").write_text(json.dumps(rows, indent=2))
-    print(f"\n{args.val_data}: {args.budget:.0f} s of CPU training per run, {args.threads} threads, seed {args.seed} "
-          f"(metres; rmse_far: pixels > {args.far:g} px from every sparse point)\n")
+        for seed in args.seeds:
+            results.append(run_once(run, seed, train_dir, val_dir, args, extra))
+            print(json.dumps(results[-1]), flush=True)
+        figure(args.out / f"{args.pattern}_{run}{args.tag}_s{args.seeds[0]}" / "checkpoint.pt", val_dir,
+               args.out / f"{args.pattern}_{run}{args.tag}_val_frame.png")
+    rows = summarise(results, fills)
+    with io.atomic_write(args.out / f"results_{args.pattern}{args.tag}.json") as tmp:
+        tmp.write_text(json.dumps({"fills": fills, "runs": results, "table": rows, "budget_s": args.budget,
+                                   "pattern": args.pattern, "threads": args.threads}, indent=1))
+    print(f"\n{val_dir}: pattern {args.pattern}, {args.budget:.0f} s of CPU training per run and seed, "
+          f"{args.threads} threads, seeds {args.seeds} (RMSE in metres, mean over images; far: > {args.far:g} px "
+          "from every sparse point; beyond: above the top sparse point of the column)\n")
     print(markdown_table(rows))
 
 

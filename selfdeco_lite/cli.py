@@ -8,6 +8,7 @@ Commands:
     predict     complete one sparse depth map with a trained checkpoint
     evaluate    depth metrics of a model or a classical baseline (folder, NYUv2 or KITTI protocol)
     pretrained  rebuild the shipped synthetic-rooms model and its model card
+    sparsify    re-make the sparse depth of sequence folders from their gt (virtual LiDAR or uniform samples)
 
 Every command is registered the same way: ``_add_<command>(sub)`` declares its arguments and sets
 ``func=_run_<command>``, which returns the exit code. Exit codes: 0 success; 1 an error in the inputs or
@@ -57,6 +58,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--sweeps", type=int, default=1, help="LiDAR sweeps accumulated per frame (default 1)")
     s.add_argument("--range-noise", type=float, default=0.0, help="LiDAR range noise std in metres (default 0)")
     s.add_argument("--static", action="store_true", help="no moving object")
+    s.add_argument("--ceiling", choices=("plain", "textured"), default="plain",
+                   help="plain (textureless, the default) or textured (tiles, lamps, vents); the LiDAR never "
+                        "sees the ceiling either way")
     s.set_defaults(func=_run_synth)
 
 
@@ -66,7 +70,7 @@ def _run_synth(args: argparse.Namespace) -> int:
     h, w = args.size
     lidar = synthetic.LidarConfig(beams=args.beams, sweeps=args.sweeps, range_noise=args.range_noise)
     cfg = synthetic.SynthConfig(width=w, height=h, frames=args.frames, seed=args.seed, lidar=lidar,
-                                moving_object=not args.static)
+                                moving_object=not args.static, ceiling=args.ceiling)
     if args.sequences == 1:
         paths = [synthetic.write_synthetic(args.out, cfg)]
     else:
@@ -350,6 +354,11 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-depth", type=float, default=None, metavar="M",
                    help="evaluation cap on ground truth in metres (NYUv2: 10; folder: none; KITTI has none)")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate only the first N images")
+    p.add_argument("--regions", action="store_true",
+                   help="folder: also RMSE / MAE on the pixels far from every sparse point and beyond the sensor "
+                        "(above the top sparse point of each column), in the table and the JSON")
+    p.add_argument("--far-radius", type=float, default=5.0, metavar="PX",
+                   help="with --regions: the far region is farther than PX pixels from every point (default 5)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON")
     p.add_argument("--device", default="cpu", help="device for --checkpoint (default cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -367,9 +376,21 @@ def _nyuv2_paths(data: Path, split: Path | None) -> tuple[Path, Path | None]:
 def _run_evaluate(args: argparse.Namespace) -> int:
     """Prints the metrics table and writes ``--json``."""
     from .datasets.nyuv2 import NYU_MAX_DEPTH
-    from .evaluate import evaluate_folder, evaluate_kitti, evaluate_nyuv2, format_table, make_predictor, write_results
+    from .evaluate import (
+        evaluate_folder,
+        evaluate_kitti,
+        evaluate_nyuv2,
+        format_region_table,
+        format_table,
+        make_predictor,
+        write_results,
+    )
 
     show = False if args.quiet else None
+    if args.regions and args.protocol != "folder":
+        print(f"error: --regions is for the folder protocol (sequence folders with gt/), not {args.protocol}",
+              file=sys.stderr)
+        return EXIT_USAGE
     cap = NYU_MAX_DEPTH if args.protocol == "nyuv2" and args.max_depth is None else args.max_depth
     # IP-Basic inverts depth below its cap: the evaluation cap where there is one, else KITTI's 100 m.
     fill_cap = cap if cap is not None and args.protocol != "kitti" else IPBASIC_KITTI_CAP
@@ -388,8 +409,11 @@ def _run_evaluate(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         res = evaluate_kitti(args.data, predictor, limit=args.limit, progress=show)
     else:
-        res = evaluate_folder(args.data, predictor, max_depth=cap, limit=args.limit, progress=show)
+        res = evaluate_folder(args.data, predictor, max_depth=cap, limit=args.limit, progress=show,
+                              regions=args.regions, far_radius=args.far_radius)
     print(format_table(res))
+    if args.regions:
+        print(format_region_table(res))
     print(f"{res['protocol']}: {res['mean']['n_images']} images in {res['seconds']:.1f} s")
     if args.json is not None:
         print(f"wrote {write_results(res, args.json)}")
@@ -423,10 +447,65 @@ def _run_pretrained(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ----------------------------------------------------------------------------- sparsify
+
+def _elevation(text: str) -> tuple[float, float]:
+    """Parse command-line ``LO:HI`` degrees into ``(lo, hi)``."""
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO:HI in degrees like -31:-1, got {text!r}") from None
+    if not -90 < lo <= hi < 90:
+        raise argparse.ArgumentTypeError(f"expected -90 < LO <= HI < 90 degrees, got {text!r}")
+    return lo, hi
+
+
+def _add_sparsify(sub: argparse._SubParsersAction) -> None:
+    """sparsify SRC OUT [--pattern lidar|uniform] [--beams N] [--elevation=LO:HI] ..."""
+    from .sparsify import PATTERNS
+
+    s = sub.add_parser(
+        "sparsify", help="re-make the sparse depth of sequence folders from their gt",
+        description="Copy sequence folders with gt/ to OUT (same relative layout, same rgb, gt, intrinsics and poses) "
+                    "with sparse/ read off the ground truth: a virtual multi-beam LiDAR at the camera centre or "
+                    "uniform samples. Each output holds SPARSIFY.json with the pattern and its parameters. "
+                    "KITTI-like LiDAR: --beams 64 --elevation=-25:3.")
+    s.add_argument("src", type=Path, help="a sequence folder with gt/ or a folder of them")
+    s.add_argument("out", type=Path, help="output folder (must not exist or be empty, unless --overwrite)")
+    s.add_argument("--pattern", choices=PATTERNS, default="lidar", help="default: %(default)s")
+    s.add_argument("--beams", type=int, default=16, help="lidar: number of beams (default 16)")
+    s.add_argument("--elevation", type=_elevation, default="-31:-1", metavar="LO:HI",
+                   help="lidar: lowest and highest beam elevation in degrees, positive up; write --elevation=-31:-1 "
+                        "with '=' for negative values (default -31:-1)")
+    s.add_argument("--column-step", type=int, default=2, help="lidar: one point every N image columns (default 2)")
+    s.add_argument("--points", type=int, default=500, help="uniform: points per frame (default 500)")
+    s.add_argument("--seed", type=int, default=0, help="uniform: seed of the per-frame draws (default 0)")
+    s.add_argument("--overwrite", action="store_true", help="replace what an earlier run wrote to OUT")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_run_sparsify)
+
+
+def _run_sparsify(args: argparse.Namespace) -> int:
+    """Runs :func:`selfdeco_lite.sparsify.sparsify_dataset` and prints one line per written sequence."""
+    import json
+
+    from .sparsify import SPARSIFY_FILE, sparsify_dataset
+
+    paths = sparsify_dataset(args.src, args.out, args.pattern, beams=args.beams, elevation=args.elevation,
+                             column_step=args.column_step, points=args.points, seed=args.seed,
+                             overwrite=args.overwrite, progress=not args.quiet)
+    for p in paths:
+        info = json.loads((p / SPARSIFY_FILE).read_text())
+        print(f"wrote {p} ({info['frames']} frames, {args.pattern}, "
+              f"{info['points_per_frame']['mean']:.1f} points per frame)")
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------------------- parser
 
 COMMANDS = (("synth", _add_synth), ("demo", _add_demo), ("poses", _add_poses), ("train", _add_train),
-            ("predict", _add_predict), ("evaluate", _add_evaluate), ("pretrained", _add_pretrained))
+            ("predict", _add_predict), ("evaluate", _add_evaluate), ("pretrained", _add_pretrained),
+            ("sparsify", _add_sparsify))
 """The subcommands in ``--help`` order, each with its registration function."""
 
 

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from selfdeco_lite import io, pose_cache
-from selfdeco_lite.cli import build_parser, main
+from selfdeco_lite.cli import COMMANDS, build_parser, main
 from selfdeco_lite.model import SelfDeco
 from selfdeco_lite.train import Trainer, load_checkpoint
 
@@ -129,7 +129,7 @@ def _subcommands() -> dict[str, argparse.ArgumentParser]:
     return dict(sub.choices)
 
 
-@pytest.mark.parametrize("command", ["synth", "demo", "train", "predict", "evaluate"])
+@pytest.mark.parametrize("command", [name for name, _ in COMMANDS])
 def test_help_documents_every_flag(command, capsys):
     parser = _subcommands()[command]
     with pytest.raises(SystemExit) as e:
@@ -146,7 +146,7 @@ def test_help_documents_every_flag(command, capsys):
 def test_top_level_help_lists_the_commands():
     out = subprocess.run([sys.executable, "-m", "selfdeco_lite", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0
-    for command in ("synth", "demo", "train", "predict", "evaluate"):
+    for command, _ in COMMANDS:
         assert command in out.stdout
 
 
@@ -204,3 +204,23 @@ def test_synth_default_size_is_160x120(tmp_path):
     """The default is WxH text too, converted like a given --size (a (W, H) tuple default would be read as (H, W))."""
     assert main(["synth", str(tmp_path / "d"), "--frames", "2", "--static"]) == 0
     assert io.read_sequence(tmp_path / "d").image_size == (120, 160)
+
+
+def test_evaluate_regions_adds_the_region_table_and_json(data_root, tmp_path, capsys):
+    out = tmp_path / "regions.json"
+    assert main(["evaluate", str(data_root), "--baseline", "linear", "--regions", "--far-radius", "3",
+                 "--json", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "beyond the sensor" in text and "far from points" in text
+    res = json.loads(out.read_text())
+    assert set(res["regions"]) == {"all", "far", "beyond"} and res["settings"]["far_radius"] == 3.0
+    assert res["regions"]["all"]["rmse"] == pytest.approx(res["mean"]["rmse"])
+    assert res["regions"]["beyond"]["n_images"] >= 1, "the synthetic LiDAR never sees the ceiling"
+    assert main(["evaluate", str(tmp_path / "x.mat"), "--baseline", "nn", "--protocol", "nyuv2", "--regions"]) == 2
+    assert "folder protocol" in capsys.readouterr().err
+
+
+def test_synth_textured_ceiling(tmp_path):
+    assert main(["synth", str(tmp_path / "t"), "--frames", "1", "--size", "32x24", "--ceiling", "textured"]) == 0
+    meta = json.loads((tmp_path / "t" / "meta.json").read_text())
+    assert meta["config"]["ceiling"] == "textured"
