@@ -10,11 +10,28 @@ training images/s at 160x120 for each variant, trains each for ``--budget`` seco
 the CPU recipe of :data:`selfdeco_lite.train.CPU_RECIPE`, and evaluates on the held-out sequences
 (RMSE, MAE, AbsRel, delta1; metres, mean over images) together with nearest-neighbour fill and
 IP-Basic. Prints a Markdown table.
+
+``--speed`` measures training speed only: images/s of the CPU recipe at ``--size`` on ``--data`` (or on
+synthetic rooms rendered at that size), with and without the photometric term, optionally against another
+checkout of the package (``--compare DIR``, e.g. ``git worktree add /tmp/old HEAD~5``) and with config
+overrides (``--set photo_full_res=false``), every configuration timed step by step in turn, in one
+process, so that all of them see the same machine load:
+
+    python benchmarks/train_bench.py --speed --size 270x180 --data TRAIN --compare /tmp/old --threads 1
+    python benchmarks/train_bench.py --speed --size 270x180 --set photo_full_res=false --steps 12
+
+A step is what the trainer does per batch: load and collate the items, forward, loss, backward, Adam; the
+median over ``--steps`` steps (after two warm-up steps) is reported, with its phases. ``--warm`` first loads
+every item once (the steady state after the first epoch, when the dataset's cache holds frames and fills).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import json
+import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -43,6 +60,135 @@ def throughput(cfg: train.TrainConfig, steps: int = 6, warmup: int = 2) -> float
     return steps * cfg.batch_size / (time.perf_counter() - t0)
 
 
+def load_package(path: Path, name: str = "selfdeco_lite_compare"):
+    """Import another checkout's ``selfdeco_lite`` (``path`` = the repository or the package folder) under ``name``."""
+    pkg = path / "selfdeco_lite" if (path / "selfdeco_lite" / "__init__.py").is_file() else path
+    spec = importlib.util.spec_from_file_location(name, pkg / "__init__.py", submodule_search_locations=[str(pkg)])
+    if spec is None or not (pkg / "__init__.py").is_file():
+        raise SystemExit(f"--compare: no selfdeco_lite package at {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+class _TimedNet:
+    """Wraps a trainer's network to time its forward pass (the trainer calls ``net(...)`` and ``net.train()``)."""
+
+    def __init__(self, net, clock: dict):
+        self.net, self.clock = net, clock
+
+    def __call__(self, *args, **kwargs):
+        t = time.perf_counter()
+        out = self.net(*args, **kwargs)
+        self.clock["forward"] = time.perf_counter() - t
+        return out
+
+    def train(self, mode: bool = True):
+        return self.net.train(mode)
+
+
+class SpeedCase:
+    """One configuration of :func:`speed_table`: a trainer of some package version, stepped on demand."""
+
+    def __init__(self, pkg, label: str, data: Path, size, overrides: dict, lambda_p: float, warm: bool, out: Path):
+        fields = {f for f in pkg.train.TrainConfig.__dataclass_fields__}
+        unknown = sorted(set(overrides) - fields)
+        if unknown:
+            raise SystemExit(f"--set: {label} has no config fields {unknown}")
+        cfg = pkg.train.load_config(None, data=str(data), out=str(out), recipe="cpu", size=size, lambda_p=lambda_p,
+                                    progress=False, **overrides)
+        self.label, self.lambda_p, self.overrides = label, lambda_p, overrides
+        self.tr = pkg.train.Trainer(cfg)
+        self.collate = pkg.data.collate
+        self.clock: dict = {}
+        self.tr.net = _TimedNet(self.tr.net, self.clock)
+        if warm:
+            for i in range(len(self.tr.dataset)):
+                self.tr.dataset[i]
+        self.i = 0
+        self.phases: list[dict] = []
+
+    def step(self, record: bool) -> None:
+        tr, n, b = self.tr, len(self.tr.dataset), self.tr.cfg.batch_size
+        t0 = time.perf_counter()
+        batch = self.collate([tr.dataset[(self.i + k) % n] for k in range(b)])
+        self.i += b
+        t1 = time.perf_counter()
+        tr.net.train()
+        loss, _ = tr.loss(batch)
+        t2 = time.perf_counter()
+        tr.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        t3 = time.perf_counter()
+        tr.optimizer.step()
+        tr.scheduler.step()
+        t4 = time.perf_counter()
+        if record:
+            fwd = self.clock["forward"]
+            self.phases.append({"data": t1 - t0, "forward": fwd, "loss": t2 - t1 - fwd, "backward": t3 - t2,
+                                "optimiser": t4 - t3, "step": t4 - t0})
+
+    def median(self, key: str) -> float:
+        return statistics.median(p[key] for p in self.phases)
+
+
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set: expected NAME=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def speed_table(args) -> None:
+    """``--speed``: images/s of the CPU recipe per package version, override set and photometric switch."""
+    torch.set_num_threads(args.threads)
+    tmp = Path(tempfile.mkdtemp(prefix="selfdeco_train_speed_"))
+    size = args.size or (180, 270)
+    data = args.data
+    if data is None:
+        synthetic.write_synthetic_dataset(tmp / "train", args.train_sequences, seed=1000, frames=12, width=size[1],
+                                          height=size[0])
+        data = tmp / "train"
+    pose = {} if args.data is not None else {"pose": "gt"}
+    import selfdeco_lite
+
+    versions = [("this checkout", selfdeco_lite)]
+    if args.compare is not None:
+        versions.insert(0, (f"{args.compare}", load_package(args.compare)))
+    overrides = [{}] + ([_parse_set(args.set)] if args.set else [])
+    cases = []
+    for lambda_p in (1.0, 0.0):
+        for v, (label, pkg) in enumerate(versions):
+            for o in overrides if v == len(versions) - 1 else [{}]:
+                cases.append(SpeedCase(pkg, label, data, size, {**pose, **o}, lambda_p, args.warm,
+                                       tmp / f"run{len(cases)}"))
+    for s in range(args.steps + 2):  # every case one step in turn: the same minutes for all
+        for case in cases:
+            case.step(record=s >= 2)
+    rows = []
+    for case in cases:
+        ref = next(c for c in cases if c.lambda_p == case.lambda_p)
+        ms = {k: 1000 * case.median(k) for k in ("data", "forward", "loss", "backward", "optimiser", "step")}
+        rows.append({"code": case.label, "overrides": " ".join(f"{k}={v}" for k, v in case.overrides.items()
+                                                               if k != "pose") or "-",
+                     "photometric": "yes" if case.lambda_p else "no (lambda_p 0)",
+                     **{f"{k} ms": round(v) for k, v in ms.items()},
+                     "img/s": round(case.tr.cfg.batch_size / case.median("step"), 2),
+                     "x": round(ref.median("step") / case.median("step"), 2)})
+    where = f"{args.data}" if args.data is not None else f"{args.train_sequences} synthetic rooms"
+    print(f"\nCPU recipe, {size[1]}x{size[0]}, {where}, {args.threads} threads, median of {args.steps} steps "
+          f"({'after one pass over the data' if args.warm else 'first epoch'}); x: speed-up over the first row with "
+          f"the same photometric setting\n")
+    print(markdown_table(rows, digits=2))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--budget", type=float, default=120.0, help="training seconds per variant (default 120)")
@@ -54,7 +200,16 @@ def main() -> None:
     ap.add_argument("--val-data", type=Path, help="held-out sequence folders with gt/ (default: synthesise)")
     ap.add_argument("--train-sequences", type=int, default=6)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--speed", action="store_true", help="only training images/s (see the module docstring)")
+    ap.add_argument("--steps", type=int, default=8, help="--speed: timed steps per configuration (default 8)")
+    ap.add_argument("--compare", type=Path, help="--speed: another checkout of the package to time alongside")
+    ap.add_argument("--set", nargs="+", default=[], metavar="NAME=VALUE",
+                    help="--speed: also time this checkout with these TrainConfig overrides")
+    ap.add_argument("--warm", action="store_true", help="--speed: load every item once before timing")
     args = ap.parse_args()
+    if args.speed:
+        speed_table(args)
+        return
     torch.set_num_threads(args.threads)
 
     tmp = Path(tempfile.mkdtemp(prefix="selfdeco_train_bench_"))

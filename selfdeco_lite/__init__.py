@@ -6,42 +6,35 @@ Modules mirror the notebooks (each module's docstring names its notebook): ``geo
 them: ``io`` (sequence folders), ``viz`` (figures), ``nb`` (notebook set-up), ``utils`` (shared helpers),
 ``datasets`` (NYUv2, KITTI and downloads, for researchers), ``sample_data`` (a 36-frame real indoor sequence
 shipped with the package), ``pretrained`` (the shipped synthetic-rooms model), ``demo`` and ``cli``.
-``import selfdeco_lite as sd`` then ``sd.geometry.project(...)``.
+``import selfdeco_lite as sd`` then ``sd.geometry.project(...)``: each module is imported the first time it is
+used (``import selfdeco_lite`` itself imports none of them, so ``python -m selfdeco_lite --help`` starts fast).
 """
 
-from . import (
-    baselines,
-    data,
-    datasets,
-    evaluate,
-    geometry,
-    io,
-    keypoints,
-    losses,
-    metrics,
-    model,
-    nb,
-    pac,
-    pose,
-    pose_cache,
-    predict,
-    pretrained,
-    sample_data,
-    sparse_conv,
-    synthetic,
-    train,
-    utils,
-    viz,
-    warp,
-)
-from .utils import moved_names
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.3.0"
-__all__ = ["baselines", "data", "datasets", "evaluate", "geometry", "io", "keypoints", "losses", "metrics", "model",
-           "nb", "pac", "pose", "pose_cache", "predict", "pretrained", "sample_data", "sparse_conv", "synthetic",
-           "train", "utils", "viz", "warp", "__version__"]
+
+_SUBMODULES = ("baselines", "data", "datasets", "evaluate", "geometry", "io", "keypoints", "losses", "metrics", "model",
+               "nb", "pac", "pose", "pose_cache", "predict", "pretrained", "sample_data", "sparse_conv", "synthetic",
+               "train", "utils", "viz", "warp")
+__all__ = [*_SUBMODULES, "__version__"]
 
 # Modules that moved (one release): ``sd.real_data`` -> ``sd.datasets`` (nyuv2, kitti, mat5); ``sd.download`` ->
 # ``sd.datasets.download``. The old modules still import, and each of their names warns once used.
-__getattr__ = moved_names(__name__, {"real_data": "real_data", "download": "download"},
-                          homes={"real_data": "selfdeco_lite.datasets", "download": "selfdeco_lite.datasets.download"})
+_MOVED = {"real_data": "real_data", "download": "download"}
+_MOVED_HOMES = {"real_data": "selfdeco_lite.datasets", "download": "selfdeco_lite.datasets.download"}
+
+
+def __getattr__(name: str):
+    """``sd.<module>`` imports the sub-module on first use (it is then an ordinary attribute)."""
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")  # the import sets the attribute for next time
+    from .utils import moved_names
+
+    return moved_names(__name__, _MOVED, homes=_MOVED_HOMES)(name)
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_SUBMODULES})

@@ -118,6 +118,11 @@ class SequenceDataset(torch.utils.data.Dataset):
         prior: also return ``prior``, the (fill, mask) maps (:func:`selfdeco_lite.baselines.prior_maps`,
             ``"linear"`` or ``"nearest"``) of the network's sparse input, for a model with a prior; ``None``: none.
         prior_reach: the prior's ``reach`` (:func:`selfdeco_lite.baselines.prior_maps`).
+        cache_mb: memory (MiB) for keeping decoded, resized frames and prior maps between epochs (0: none).
+            Only what does not depend on the random draw is kept -- the resized RGB and sparse depth of a
+            frame, and its prior maps per (crop window, flip) when there is no point hold-out -- so every
+            item is exactly what it would be without the cache. Entries are added until the budget is
+            spent, never evicted; each DataLoader worker process has its own.
 
     Each item is a dict: ``rgb`` (3,H,W) float [0,1] target, ``rgb_aug`` (3,H,W) network input,
     ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres (the network's input), ``sparse_all`` (1,H,W)
@@ -130,7 +135,7 @@ class SequenceDataset(torch.utils.data.Dataset):
                  size: tuple[int, int] | None = None, crop: tuple[int, int] | None = None,
                  pose: str | PoseReader = "pnp", pnp_method: str = "xfeat",
                  augment: AugmentConfig | None = None, with_gt: bool = False, seed: int = 0,
-                 prior: str | None = None, prior_reach: float = 0.15):
+                 prior: str | None = None, prior_reach: float = 0.15, cache_mb: float = 1024.0):
         if isinstance(roots, (str, Path)):
             roots = io.find_sequences(roots)
             if not roots:
@@ -144,6 +149,11 @@ class SequenceDataset(torch.utils.data.Dataset):
         if prior is not None and prior not in FILLS:
             raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
         self.prior, self.prior_reach = prior, float(prior_reach)
+        if not cache_mb >= 0:
+            raise ValueError(f"cache_mb: expected a memory budget >= 0 MiB, got {cache_mb}")
+        self.cache_bytes = int(cache_mb * 2**20)
+        self._cache: dict[tuple, np.ndarray] = {}
+        self._cached_bytes = 0
         if augment is not None and augment.holdout:
             lo, hi = augment.holdout
             if not 0 <= lo <= hi < 1:
@@ -197,17 +207,52 @@ class SequenceDataset(torch.utils.data.Dataset):
         flip = bool(rng is not None and self.augment.flip and rng.random() < 0.5)
         return (h, w), (top, left), flip, K
 
-    def _image(self, img: np.ndarray, geo, kind: str) -> np.ndarray:
-        size, (top, left), flip, _ = geo
+    def _resized(self, k: int, t: int, kind: str, size: tuple[int, int]) -> np.ndarray:
+        """Frame ``t`` of sequence ``k``: its ``kind`` ("rgb", "sparse" or "gt") image resized to ``size``
+        (cached). Reads only that image (training never opens ``gt/``)."""
+        key = (kind, k, t)
+        img = self._cache.get(key)
+        if img is not None:
+            return img
+        img = _read_image(self.sequences[k], t, kind)
         if kind == "rgb":
             img = _resize_rgb(img, size) if img.shape[:2] != tuple(size) else img
         elif kind == "sparse":
             img = resize_sparse_depth(img, size) if img.shape != tuple(size) else img
         else:
             img = _resize_gt(img, size) if img.shape != tuple(size) else img
+        self._remember(key, img)
+        return img
+
+    def _remember(self, key: tuple, value: np.ndarray) -> None:
+        if self._cached_bytes + value.nbytes <= self.cache_bytes:
+            value.setflags(write=False)  # cached arrays are shared between items: never modified
+            self._cache[key] = value
+            self._cached_bytes += value.nbytes
+
+    def _image(self, k: int, t: int, geo, kind: str) -> np.ndarray:
+        size, (top, left), flip, _ = geo
+        img = self._resized(k, t, kind, size)
         if self.crop is not None:
             img = img[top:top + self.crop[0], left:left + self.crop[1]]
-        return np.ascontiguousarray(img[:, ::-1] if flip else img)
+        return np.array(img[:, ::-1] if flip else img, order="C")  # a copy, never the cached array
+
+    def _prior(self, k: int, t: int, geo, sparse_in: np.ndarray, cacheable: bool) -> np.ndarray:
+        """(2, H, W) prior maps of the network's sparse input (cached per crop window and flip when the input
+        is not randomised: a fill does not commute with a flip, Delaunay and nearest-point ties break
+        differently in the mirror image)."""
+        from .baselines import prior_maps
+
+        key = ("prior", k, t, geo[1], geo[2])
+        maps = self._cache.get(key) if cacheable else None
+        if maps is None:
+            if not (sparse_in > 0).any():
+                raise ValueError(f"{self.sequences[k].root}: frame {t} has no sparse point (after "
+                                 "resizing/cropping); a model with a prior needs at least one")
+            maps = prior_maps(sparse_in, self.prior, self.prior_reach)
+            if cacheable:
+                self._remember(key, maps)
+        return maps
 
     def __getitem__(self, index: int) -> dict:
         k, t = self.items[index]
@@ -215,9 +260,8 @@ class SequenceDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng((self.seed, self.epoch, index)) if self.augment is not None else None
         geo = self._geometry(seq, rng)
         (h, w), _, flip, K = geo
-        frame = seq.frame(t)
-        rgb = self._image(frame.rgb, geo, "rgb")
-        sources = [self._image(seq.frame(t + o).rgb, geo, "rgb") for o in self.offsets]
+        rgb = self._image(k, t, geo, "rgb")
+        sources = [self._image(k, t + o, geo, "rgb") for o in self.offsets]
         T_all, valid_all = self.poses[k]
         T = T_all[t].copy()
         valid = valid_all[t].copy()
@@ -228,8 +272,9 @@ class SequenceDataset(torch.utils.data.Dataset):
             K[0, 1] = -K[0, 1]
             T = flip_pose(T)
         T = np.where(valid[:, None, None], T, np.eye(4))  # invalid poses are flagged, never used
-        sparse = self._image(frame.sparse, geo, "sparse").astype(np.float32)
-        sparse_in = self._holdout(sparse, rng) if rng is not None and self.augment.holdout else sparse
+        sparse = self._image(k, t, geo, "sparse").astype(np.float32)
+        held_out = rng is not None and bool(self.augment.holdout)
+        sparse_in = self._holdout(sparse, rng) if held_out else sparse
         to_t = lambda a: image_to_tensor(a)[0]  # (3, H, W) float in [0, 1]
         rgb_t = to_t(rgb)
         item = {
@@ -244,14 +289,9 @@ class SequenceDataset(torch.utils.data.Dataset):
             "index": index,
         }
         if self.prior is not None:
-            from .baselines import prior_maps
-
-            if not (sparse_in > 0).any():
-                raise ValueError(f"{seq.root}: frame {t} has no sparse point (after resizing/cropping); "
-                                 "a model with a prior needs at least one")
-            item["prior"] = torch.from_numpy(prior_maps(sparse_in, self.prior, self.prior_reach))
+            item["prior"] = torch.from_numpy(self._prior(k, t, geo, sparse_in, cacheable=not held_out).copy())
         if self.with_gt:
-            item["gt"] = torch.from_numpy(self._image(frame.gt, geo, "gt"))[None].float()
+            item["gt"] = torch.from_numpy(self._image(k, t, geo, "gt"))[None].float()
         return item
 
     def _holdout(self, sparse: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -276,6 +316,17 @@ class SequenceDataset(torch.utils.data.Dataset):
         x = ke.adjust_saturation(x, float(rng.uniform(1 - a.saturation, 1 + a.saturation))) if a.saturation else x
         x = ke.adjust_hue(x, float(rng.uniform(-a.hue, a.hue)) * 2 * np.pi) if a.hue else x
         return x[0].clamp(0, 1)
+
+
+def _read_image(seq: io.SequenceFolder, t: int, kind: str) -> np.ndarray:
+    """One image of frame ``t``: ``"rgb"`` (H, W, 3) uint8, ``"sparse"`` / ``"gt"`` (H, W) metres
+    (what :meth:`io.SequenceFolder.frame` reads, one image at a time)."""
+    stem = seq.stems[t]
+    if kind == "rgb":
+        path = seq._rgb[stem]
+        return seq._check_size(io.read_rgb(path), path)
+    files = seq._sparse if kind == "sparse" else seq._gt
+    return seq._check_size(io.read_depth_png(files[stem]), files[stem])
 
 
 def _pnp_reader(method: str) -> PoseReader:

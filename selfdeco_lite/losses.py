@@ -23,9 +23,10 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
-from .geometry import check_shape
-from .warp import inverse_warp
+from .geometry import check_shape, resize_intrinsics
+from .warp import inverse_warp_multi
 
 __all__ = [
     "AUTOMASK_TOL",
@@ -113,7 +114,9 @@ def erode_valid(valid: Tensor) -> Tensor:
     those pixels must not count. Windows are clipped at the image border (where SSIM reflects).
     """
     check_shape(valid, ["B", "C", "H", "W"], "valid")
-    return -F.max_pool2d(-valid.float(), 3, stride=1, padding=1) > 0.5
+    v = F.pad(valid.bool(), (1, 1, 1, 1), value=True)  # outside the image: no constraint
+    rows = v[..., :, :-2] & v[..., :, 1:-1] & v[..., :, 2:]
+    return rows[..., :-2, :] & rows[..., 1:-1, :] & rows[..., 2:, :]
 
 
 def photometric(x: Tensor, y: Tensor, alpha: float = 0.85) -> Tensor:
@@ -142,6 +145,179 @@ def photometric(x: Tensor, y: Tensor, alpha: float = 0.85) -> Tensor:
         return l1
     dssim = ((1 - ssim(x, y)) / 2).clamp(0, 1).mean(1, keepdim=True)
     return alpha * dssim + (1 - alpha) * l1
+
+
+# The training objective's photometric errors, fast on CPU. Images are reflection-padded to (H+2, W+2) and
+# laid out flat, one after the other, followed by 2 (W+2) + 2 zeros; a 3x3 box mean is then a sum of nine
+# shifted contiguous 1-D slices (``_box3_flat``), and every elementwise step of SSIM runs on contiguous
+# memory over the whole padded grid. Entries at padded rows/columns (r >= H or c >= W of the grid) are
+# meaningless and are cut off at the end (forward) or get zero gradient (backward).
+
+
+def _box3_flat(f: Tensor, wp: int, n: int) -> Tensor:
+    """``out[i] = mean(f[i + a wp + b] for a, b in 0..2)`` for ``i < n``; ``f`` 1-D with >= n + 2 wp + 2 entries.
+
+    On padded images of width ``wp`` laid out flat this is :func:`box_mean3` (same summation order)."""
+    m = n + 2 * wp
+    rows = f[:m] + f[1:m + 1]
+    rows += f[2:m + 2]
+    out = rows[:n] + rows[wp:wp + n]
+    out += rows[2 * wp:2 * wp + n]
+    return out.div_(9)
+
+
+def _reflect_pad_flat(x: Tensor) -> Tensor:
+    """(N, H, W) -> 1-D: ``F.pad(x, (1, 1, 1, 1), mode="reflect")`` flattened, then 2 (W+2) + 2 zeros."""
+    n, h, w = x.shape
+    hp, wp = h + 2, w + 2
+    buf = x.new_empty(n * hp * wp + 2 * wp + 2)
+    grid = buf[:n * hp * wp].view(n, hp, wp)
+    grid[:, 1:-1, 1:-1] = x
+    grid[:, 0, 1:-1] = x[:, 1]
+    grid[:, -1, 1:-1] = x[:, -2]
+    grid[:, :, 0] = grid[:, :, 2]
+    grid[:, :, -1] = grid[:, :, -3]
+    buf[n * hp * wp:].zero_()
+    return buf
+
+
+def _with_tail(t: Tensor, tail: int, front: bool = False) -> Tensor:
+    """1-D ``t`` followed (or, ``front=True``, preceded) by ``tail`` zeros."""
+    z = t.new_zeros(tail)
+    return torch.cat([z, t] if front else [t, z])
+
+
+def _reflect_pad_adjoint(gp: Tensor) -> Tensor:
+    """The adjoint of ``F.pad(x, (1, 1, 1, 1), mode="reflect")``: (..., H+2, W+2) -> (..., H, W)."""
+    cols = gp[..., :, 1:-1].clone()  # padded column 0 is column 1 of x, padded column W+1 is column W-2
+    cols[..., :, 1] += gp[..., :, 0]
+    cols[..., :, -2] += gp[..., :, -1]
+    g = cols[..., 1:-1, :].clone()  # the same for the rows
+    g[..., 1, :] += cols[..., 0, :]
+    g[..., -2, :] += cols[..., -1, :]
+    return g
+
+
+class _Target(NamedTuple):
+    """What :func:`photometric` needs of the target ``y`` (B, C, H, W), computed once for all its comparisons.
+
+    ``yp`` is the padded-flat target (B*C*P + 2 (W+2) + 2 entries, ``P = (H+2)(W+2)``); ``mu``, ``mu2_c1``
+    (``mu_y^2 + C1``) and ``var_c2`` (``sigma_y^2 + C2``) are (B*C*P,) on the padded grid."""
+
+    y: Tensor
+    yp: Tensor
+    mu: Tensor
+    mu2_c1: Tensor
+    var_c2: Tensor
+
+
+def _target_stats(y: Tensor) -> _Target:
+    with torch.no_grad():
+        b, c, h, w = y.shape
+        n, wp = b * c * (h + 2) * (w + 2), w + 2
+        yp = _reflect_pad_flat(y.reshape(b * c, h, w))
+        mu, eyy = _box3_flat(yp, wp, n), _box3_flat(yp * yp, wp, n)
+        mu2 = mu * mu
+        return _Target(y, yp, mu, mu2 + SSIM_C1, eyy - mu2 + SSIM_C2)
+
+
+def _channel_mean(t: Tensor) -> Tensor:
+    """(G, B, C, h, w) -> (G, B, h, w) mean over C, as a sum of slices (a reduction over a middle
+    dimension is several times slower on CPU)."""
+    total = t[:, :, 0]
+    for i in range(1, t.shape[2]):
+        total = total + t[:, :, i]
+    return total / t.shape[2]
+
+
+def _photometric_forward(x: Tensor, target: _Target, alpha: float) -> tuple[Tensor, tuple[Tensor, ...]]:
+    """(G, B, C, H, W) -> ((G, B, H, W) :func:`photometric` errors against ``target``, what backward needs)."""
+    g, b, c, h, w = x.shape
+    l1 = _channel_mean((x - target.y).abs())
+    if alpha == 0.0:
+        return l1, (x,)
+    hp, wp = h + 2, w + 2
+    nb = b * c * hp * wp  # one group, padded
+    n, tail = g * nb, 2 * wp + 2
+    xp = _reflect_pad_flat(x.reshape(g * b * c, h, w))
+    xy = x.new_empty(n + tail)
+    torch.mul(xp[:n].view(g, nb), target.yp[:nb], out=xy[:n].view(g, nb))
+    xy[n:].zero_()
+    view = lambda t: t.view(g, nb)  # noqa: E731  # broadcasts against the target's (nb,)
+    mu_x, exx, exy = view(_box3_flat(xp, wp, n)), view(_box3_flat(xp * xp, wp, n)), view(_box3_flat(xy, wp, n))
+    mxy = mu_x * target.mu
+    big_a = 2 * mxy + SSIM_C1
+    big_b = 2 * (exy - mxy) + SSIM_C2
+    mu_x2 = mu_x * mu_x
+    big_c = mu_x2 + target.mu2_c1
+    big_d = exx - mu_x2 + target.var_c2
+    inv_den = 1 / (big_c * big_d)
+    s = big_a * big_b * inv_den
+    dssim = (1 - s) / 2
+    dssim_px = _channel_mean(dssim.clamp(0, 1).view(g, b, c, hp, wp)[..., :h, :w])
+    err = alpha * dssim_px + (1 - alpha) * l1
+    return err, (x, xp, mu_x, big_a, big_b, big_c, big_d, inv_den, s, dssim)
+
+
+class _PhotometricToTarget(torch.autograd.Function):
+    """:func:`photometric` of G groups of B images against one target, with a hand-written backward.
+
+    ``x`` is (G, B, C, H, W) and is compared with ``target.y`` (B, C, H, W) in every group; the target's
+    statistics come precomputed (:func:`_target_stats`) and are not differentiated. Forward: the three
+    box means of the SSIM window over ``x`` (``mu_x``, ``E[x^2]``, ``E[xy]``), then
+    ``S = A B' / (C' D)`` with ``A = 2 mu_x mu_y + C1``, ``B' = 2 (E[xy] - mu_x mu_y) + C2``,
+    ``C' = mu_x^2 + mu_y^2 + C1``, ``D = sigma_x^2 + sigma_y^2 + C2``. Backward, for ``g_S = dL/dS``:
+
+    .. math:: \\frac{\\partial L}{\\partial \\mu_x} = 2 g_S \\Big(\\mu_y \\frac{B' - A}{C' D}
+              - \\mu_x S \\big(\\tfrac{1}{C'} - \\tfrac{1}{D}\\big)\\Big), \\quad
+              \\frac{\\partial L}{\\partial E[x^2]} = -\\frac{g_S S}{D}, \\quad
+              \\frac{\\partial L}{\\partial E[xy]} = \\frac{2 g_S A}{C' D}
+
+    carried back through the box means (their adjoint: the box mean of the gradient preceded by
+    ``2 (W+2) + 2`` zeros) and the reflection padding, plus the L1 term's ``sign(x - y)``. It equals
+    autograd through :func:`photometric` up to float round-off (tested), with a fraction of its work.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, target: _Target, alpha: float) -> Tensor:  # type: ignore[override]
+        err, saved = _photometric_forward(x, target, alpha)
+        ctx.save_for_backward(*saved)
+        ctx.conf = (target, alpha)
+        return err
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        target, alpha = ctx.conf
+        x = ctx.saved_tensors[0]
+        g, b, c, h, w = x.shape
+        grad_x = ((1 - alpha) / c) * grad.unsqueeze(2) * torch.sign(x - target.y)
+        if alpha == 0.0:
+            return grad_x, None, None
+        _, xp, mu_x, big_a, big_b, big_c, big_d, inv_den, s, dssim = ctx.saved_tensors
+        hp, wp = h + 2, w + 2
+        nb = b * c * hp * wp
+        n, tail = g * nb, 2 * wp + 2
+        gp = grad.new_zeros(g, b, 1, hp, wp)  # zero at the padded rows/columns: they get no gradient
+        gp[..., 0, :h, :w] = grad * (-alpha / (2 * c))
+        g_s = (gp * ((dssim >= 0) & (dssim <= 1)).view(g, b, c, hp, wp)).view(g, nb)  # clamp passes 0 <= . <= 1
+        gsi = g_s * inv_den
+        gss = g_s * s
+        g_mu = 2 * (gsi * target.mu * (big_b - big_a) - gss * mu_x * (1 / big_c - 1 / big_d))
+        adjoint = lambda t: _box3_flat(_with_tail(t.view(-1), tail, front=True), wp, n).view(g, nb)  # noqa: E731
+        grad_xp = adjoint(g_mu) + 2 * xp[:n].view(g, nb) * adjoint(-gss / big_d) \
+            + target.yp[:nb] * adjoint(2 * gsi * big_a)
+        grad_x += _reflect_pad_adjoint(grad_xp.view(g, b, c, hp, wp))
+        return grad_x, None, None
+
+
+def _photometric_to_target(x: Tensor, target: _Target, alpha: float) -> Tensor:
+    """(G, B, C, H, W) images -> (G, B, H, W) :func:`photometric` errors against the target (``alpha`` > 0:
+    with SSIM), differentiable with respect to ``x``."""
+    if x.requires_grad and torch.is_grad_enabled():
+        return _PhotometricToTarget.apply(x, target, alpha)
+    with torch.no_grad():
+        return _photometric_forward(x, target, alpha)[0]
 
 
 # ----------------------------------------------------------------------------- min-reprojection
@@ -396,6 +572,7 @@ def total_loss(
     depth_reduction: str = "sum",
     automask_tol: float = AUTOMASK_TOL,
     min_inv_depth: float = 1e-6,
+    photo_full_res: bool = True,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """The SelfDeco training objective, multi-scale as Monodepth2.
 
@@ -413,6 +590,13 @@ def total_loss(
       the unwarped sources. ``L_photo`` = the mean over all ``H x W`` pixels of ``loss * mask`` per sample
       (masked pixels count as 0, Monodepth2's normalisation), averaged over samples that have at least
       one valid pose;
+    * with ``photo_full_res=False`` (beyond the paper: Monodepth v1's choice, not Monodepth2's) the
+      photometric term of a coarse scale ``k >= 1`` is computed at that scale's own size instead: the
+      target and sources are resized to ``h_k x w_k`` (``mode="area"``), ``K`` with them
+      (:func:`~selfdeco_lite.geometry.resize_intrinsics`), ``D = 1 / max(inv_depths[k], min_inv_depth)``
+      is used as it is, and ``L_photo`` is the mean over the ``h_k x w_k`` pixels; everything else (the
+      erosion, min, auto-mask and normalisation above, ``L_depth``, ``L_smooth``, the finest scale) is
+      unchanged. It costs ``1 + 1/4 + 1/16 + 1/64`` full-size photometric maps instead of 4;
     * ``L_depth`` = :func:`sparse_depth_loss` on the upsampled depth (``depth_reduction``);
     * ``L_smooth`` = :func:`smoothness` of ``inv_depths[k]`` with the target resized to ``h_k x w_k``
       (``mode="area"``), weighted ``1 / 2^k``.
@@ -439,6 +623,8 @@ def total_loss(
         depth_reduction: ``"sum"`` (paper) or ``"mean"``, see :func:`sparse_depth_loss`.
         automask_tol: the auto-mask's tie tolerance (``tie_tol`` of :func:`min_reprojection`).
         min_inv_depth: inverse depths are clamped to at least this before ``1 / .``.
+        photo_full_res: the photometric term of every scale at the full size (the paper, Monodepth2), or
+            of each coarse scale at its own size (see above).
 
     Returns:
         loss: 0-dim tensor to back-propagate.
@@ -452,44 +638,95 @@ def total_loss(
         pose_valid = torch.ones(b, n_src, dtype=torch.bool, device=target.device)
     pose_valid = pose_valid.to(device=target.device, dtype=torch.bool)
     eye = torch.eye(4, dtype=target.dtype, device=target.device).expand(b, 4, 4)
-    poses = [torch.where(pose_valid[:, s, None, None], T.to(target.dtype), eye) for s, T in enumerate(T_s_t)]
-    src_valid = pose_valid[:, :, None, None]  # Bx S x1x1, broadcasts over pixels
-    identity = None
-    if automask:
-        identity = torch.cat([photometric(src, target, alpha) for src in sources], dim=1)  # BxSxHxW
-    has_pose = pose_valid.any(1)  # B
-    n_photo = has_pose.sum().clamp(min=1)
+    poses = torch.stack([torch.where(pose_valid[:, s, None, None], T.to(target.dtype), eye)
+                         for s, T in enumerate(T_s_t)])  # S x B x 4 x 4
 
-    photo_k, depth_k, smooth_k, total = [], [], [], target.new_zeros(())
-    kept = target.new_zeros(())
-    for k, inv in enumerate(inv_depths):
+    depths, depth_k, smooth_k = [], [], []
+    for inv in inv_depths:
         inv_full = inv if inv.shape[-2:] == (h, w) else F.interpolate(inv, size=(h, w), mode="bilinear",
                                                                       align_corners=False)
         depth = 1.0 / inv_full.clamp(min=min_inv_depth)
-        photo = target.new_zeros(())
-        if lambda_p != 0:
-            errs, valids = [], []
-            for src, T in zip(sources, poses):
-                warped, valid = inverse_warp(src, depth, T, K)
-                errs.append(photometric(warped, target, alpha))
-                valids.append(erode_valid(valid) if alpha > 0 else valid)
-            valid = torch.cat(valids, dim=1) & src_valid
-            rep = min_reprojection(torch.cat(errs, 1), identity, valid=valid,
-                                   identity_valid=None if identity is None else src_valid.expand_as(identity),
-                                   reduce="min" if min_reproj else "mean", tie_tol=automask_tol)
-            per_sample = torch.where(rep.mask, rep.loss, torch.zeros_like(rep.loss)).mean(dim=(1, 2, 3))  # B
-            photo = torch.where(has_pose, per_sample, torch.zeros_like(per_sample)).sum() / n_photo
-            if k == 0:
-                kept = (rep.mask & has_pose[:, None, None, None]).sum() / (n_photo * h * w)
-        dloss = sparse_depth_loss(depth, sparse, reduction=depth_reduction)
+        depths.append(depth)
+        depth_k.append(sparse_depth_loss(depth, sparse, reduction=depth_reduction))
         img_k = target if inv.shape[-2:] == (h, w) else F.interpolate(target, size=inv.shape[-2:], mode="area")
-        sloss = smoothness(inv, img_k)
-        total = total + lambda_p * photo + lambda_d * dloss + lambda_s * sloss / 2**k
-        photo_k.append(photo)
-        depth_k.append(dloss)
-        smooth_k.append(sloss)
+        smooth_k.append(smoothness(inv, img_k))
+    photo_k = [target.new_zeros(())] * len(inv_depths)
+    kept = target.new_zeros(())
+    if lambda_p != 0:
+        opts = dict(alpha=alpha, automask=automask, min_reproj=min_reproj, tie_tol=automask_tol)
+        src = torch.stack(list(sources))
+        if photo_full_res:
+            photo, kept = _photometric_term(target, src, poses, pose_valid, K, torch.stack(depths), **opts)
+            photo_k = list(photo.unbind(0))
+        else:
+            photo, kept = _photometric_term(target, src, poses, pose_valid, K, depths[0][None], **opts)
+            photo_k = [photo[0]]
+            for inv in inv_depths[1:]:
+                size = tuple(inv.shape[-2:])
+                t_k = F.interpolate(target, size=size, mode="area")
+                s_k = F.interpolate(src.flatten(0, 1), size=size, mode="area").view(*src.shape[:3], *size)
+                K_k = resize_intrinsics(K, (h, w), size)
+                d_k = 1.0 / inv.clamp(min=min_inv_depth)
+                photo_k.append(_photometric_term(t_k, s_k, poses, pose_valid, K_k, d_k[None], **opts)[0][0])
+    total = target.new_zeros(())
+    for k in range(len(inv_depths)):
+        total = total + lambda_p * photo_k[k] + lambda_d * depth_k[k] + lambda_s * smooth_k[k] / 2**k
     total = total / len(inv_depths)
     mean = lambda xs: torch.stack(xs).mean().detach()  # noqa: E731
     parts = {"loss": total.detach(), "photo": mean(photo_k), "depth": mean(depth_k), "smooth": mean(smooth_k),
              "automask": kept.detach(), "pose_valid": pose_valid.float().mean()}
     return total, parts
+
+
+_SCALES_PER_CHUNK = 1
+"""Scales whose warps and photometric errors :func:`total_loss` computes in one batch (speed only)."""
+
+
+def _photometric_errors(x: Tensor, target: Tensor, stats: _Target | None, alpha: float) -> Tensor:
+    """(G, B, C, H, W) images -> (G, B, H, W) :func:`photometric` errors against ``target`` (B, C, H, W).
+
+    The hand-written backward of :class:`_PhotometricToTarget` when the target needs no gradient (training
+    data), else autograd through :func:`photometric`."""
+    if stats is not None:
+        return _photometric_to_target(x, stats, alpha)
+    return torch.stack([photometric(xi, target, alpha)[:, 0] for xi in x.unbind(0)])
+
+
+def _photometric_term(target: Tensor, sources: Tensor, poses: Tensor, pose_valid: Tensor, K: Tensor, depths: Tensor,
+                      *, alpha: float, automask: bool, min_reproj: bool, tie_tol: float) -> tuple[Tensor, Tensor]:
+    """``L_photo`` of every scale of :func:`total_loss` at once.
+
+    Args:
+        target: (B, 3, H, W); sources: (S, B, 3, H, W); poses: (S, B, 4, 4) (invalid ones already replaced);
+        pose_valid: (B, S) bool; K: (B, 3, 3); depths: (N, B, 1, H, W), one full-resolution depth per scale.
+
+    Returns:
+        ``(photo (N,), kept)``: the photometric term of each scale, and the fraction of the photometric
+        samples' pixels the mask keeps at the finest scale (0-dim).
+    """
+    n, (s, b, _, h, w) = depths.shape[0], sources.shape
+    stats = None if target.requires_grad else _target_stats(target)
+    errs, valids = [], []
+    for k in range(0, n, _SCALES_PER_CHUNK):  # chunks of a few MiB stay in the CPU caches
+        d = depths[k:k + _SCALES_PER_CHUNK]
+        warped, valid = inverse_warp_multi(sources, d, poses, K)  # n' x S x B x 3 x H x W, n' x S x B x 1 x H x W
+        errs.append(_photometric_errors(warped.view(-1, b, 3, h, w), target, stats, alpha))
+        if alpha > 0:  # SSIM reads the 3x3 window: every pixel of it must be valid
+            valid = erode_valid(valid.view(-1, 1, h, w))
+        valids.append(valid.view(-1, s, b, h, w))
+    err = torch.cat(errs).view(n, s, b, h, w)
+    src_valid = pose_valid.t()[None, :, :, None, None]  # 1 x S x B x 1 x 1
+    valid = torch.cat(valids) & src_valid
+    reduce = "min" if min_reproj else "mean"
+    loss, mask, _ = _reduce(err, valid, reduce)  # N x 1 x B x H x W
+    if automask:
+        ident = _photometric_errors(sources, target, stats, alpha)[None]  # 1 x S x B x H x W
+        ident_best, ident_any, _ = _reduce(ident, src_valid.expand_as(ident), reduce)
+        mask = mask & (~ident_any | (loss < ident_best - tie_tol))
+    loss, mask = loss[:, 0], mask[:, 0]  # N x B x H x W
+    has_pose = pose_valid.any(1)  # B
+    n_photo = has_pose.sum().clamp(min=1)
+    per_sample = torch.where(mask, loss, torch.zeros_like(loss)).mean(dim=(2, 3))  # N x B
+    photo = torch.where(has_pose, per_sample, torch.zeros_like(per_sample)).sum(1) / n_photo
+    kept = (mask[0] & has_pose[:, None, None]).sum() / (n_photo * h * w)
+    return photo, kept

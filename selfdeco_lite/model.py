@@ -317,6 +317,27 @@ def _up_block(in_ch: int, out_ch: int) -> nn.Sequential:
                          nn.BatchNorm2d(out_ch), nn.LeakyReLU(0.2, inplace=True))
 
 
+class _HeadConv2d(nn.Conv2d):
+    """``nn.Conv2d`` (same parameters and state-dict keys) that, on the CPU, computes a convolution with
+    fewer than :data:`HEAD_MIN_CHANNELS` outputs as one with that many, the extra filters zero, and
+    returns the real outputs: oneDNN's CPU convolution (and its backward) is several times slower for one
+    or two output channels than for eight (measured in ``benchmarks/README.md``). Outputs and gradients
+    are those of the plain convolution."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        n = self.out_channels
+        if x.device.type != "cpu" or n >= HEAD_MIN_CHANNELS:
+            return super().forward(x)
+        extra = HEAD_MIN_CHANNELS - n
+        w = torch.cat([self.weight, self.weight.new_zeros(extra, *self.weight.shape[1:])])
+        b = None if self.bias is None else torch.cat([self.bias, self.bias.new_zeros(extra)])
+        return F.conv2d(x, w, b, self.stride, self.padding, self.dilation, self.groups)[:, :n]
+
+
+HEAD_MIN_CHANNELS = 8
+"""Output channels that :class:`_HeadConv2d` pads a CPU head convolution to."""
+
+
 class Decoder(nn.Module):
     """Ma-et-al.-style decoder: five x2 up-sampling blocks with skip concatenation, sigmoid heads.
 
@@ -345,7 +366,7 @@ class Decoder(nn.Module):
         self.full_channels = int(full_channels)
         head_in = [channels[1] + skip_channels[2], channels[2] + skip_channels[1], channels[3] + skip_channels[0],
                    channels[4] + self.full_channels]  # at 1/8, 1/4, 1/2, 1
-        self.heads = nn.ModuleList(nn.Conv2d(c, out_channels, 3, 1, 1) for c in head_in)
+        self.heads = nn.ModuleList(_HeadConv2d(c, out_channels, 3, 1, 1) for c in head_in)
 
     def logits(self, skips: list[Tensor], full: Tensor | None = None) -> list[Tensor]:
         """The heads' pre-sigmoid outputs at 1, 1/2, 1/4, 1/8 (finest first)."""

@@ -117,12 +117,19 @@ class TrainConfig:
     lambda_s: float = _f(0.1, "smoothness weight")
     alpha: float = _f(0.85, "SSIM weight of the photometric error")
     lambda_p: float = _f(1.0, "photometric weight (0: the ablation without the photometric term)")
+    photo_full_res: bool = _f(True, "the photometric error of every scale at the full image size (the paper, "
+                              "Monodepth2); --no-photo-full-res: each coarse scale's at its own size (Monodepth v1, "
+                              "beyond the paper: a third of the photometric work)")
     automask_tol: float = _f(2e-4, "auto-mask tolerance: a warped error must beat the identity error by this much "
                              "(measured: losses.AUTOMASK_TOL)")
     depth_reduction: str = _f("sum", "sparse-depth term: sum over measured pixels (paper) or their mean",
                               choices=("sum", "mean"))
     seed: int = _f(0, "seed of the initialisation, data order and augmentation")
     num_workers: int = _f(0, "DataLoader worker processes", aliases=("--workers",))
+    cache_mb: float = _f(1024.0, "memory (MiB) for keeping decoded frames and prior fills between epochs; items are "
+                         "the same with or without it (0: off)")
+    threads: int | None = _f(None, "CPU threads of torch's operations (none: torch's default, one per core); on a "
+                             "machine whose cores other processes keep busy, 1 can be many times faster")
     device: str = _f("auto", "auto, cpu, cuda or cuda:N")
     log_every: int = _f(10, "steps between log rows")
     checkpoint_every: int = _f(100, "steps between checkpoints (one is also written at the end)")
@@ -151,6 +158,10 @@ class TrainConfig:
                              f"{self.outside_bound}")
         if self.holdout is not None and not 0 <= self.holdout[0] <= self.holdout[1] < 1:
             raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads: expected a positive number of CPU threads or none, got {self.threads}")
+        if not self.cache_mb >= 0:
+            raise ValueError(f"cache_mb: expected a memory budget >= 0 MiB, got {self.cache_mb}")
         if self.time_limit is not None and not self.time_limit > 0:
             raise ValueError(f"time_limit: expected a positive number of seconds, got {self.time_limit}")
         if not self.data:
@@ -302,6 +313,28 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
     return model
 
 
+def keep_freed_memory() -> bool:
+    """Let glibc's ``malloc`` keep freed memory for reuse (Linux; elsewhere nothing happens).
+
+    A CPU training step allocates and frees hundreds of tensors of a few MiB. By default glibc returns
+    such blocks to the system (``mmap`` / trimming) and the next step faults the pages in again, which
+    cost the photometric loss about as much time as its arithmetic (``benchmarks/README.md``). This
+    serves blocks up to 32 MiB from the heap and never trims it, so the process keeps its peak memory.
+    Returns whether the settings took effect. Process-wide; called by :class:`Trainer` on the CPU.
+    """
+    import ctypes
+    import platform
+
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(libc.mallopt(m_mmap_threshold, 32 * 2**20)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
+
+
 def _device(name: str, local_rank: int) -> torch.device:
     if name == "auto":
         return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
@@ -389,6 +422,10 @@ class Trainer:
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
+        if cfg.threads is not None:
+            torch.set_num_threads(cfg.threads)
+        if self.device.type == "cpu":
+            keep_freed_memory()
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
@@ -398,12 +435,13 @@ class Trainer:
         self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                                        pnp_method=cfg.pnp_method, augment=augment,
                                        with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior,
-                                       prior_reach=cfg.prior_reach)
+                                       prior_reach=cfg.prior_reach, cache_mb=cfg.cache_mb)
         self.val_dataset = None
         if cfg.val_data:
             self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size,
                                                pose="gt" if pose == "gt" else _no_pose, augment=None, with_gt=True,
-                                               seed=cfg.seed, prior=cfg.prior, prior_reach=cfg.prior_reach)
+                                               seed=cfg.seed, prior=cfg.prior, prior_reach=cfg.prior_reach,
+                                               cache_mb=cfg.cache_mb)
         self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
         # (min, max) measured-pixel fraction of the training inputs, stored in checkpoints (see ModelPredictor)
         self.density: tuple[float, float] | None = None
@@ -419,7 +457,8 @@ class Trainer:
         if self.world > 1:
             self.net = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=cfg.betas)
+        # foreach: one multi-tensor update instead of a loop over the parameters (the same numbers, faster on CPU)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, betas=cfg.betas, foreach=True)
         halve = cfg.lr_halve_every * (self.steps_per_epoch if cfg.lr_schedule_unit == "epoch" else 1)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: 0.5 ** (step // max(1, halve)))
         self.step = self.epoch = self.batch_in_epoch = 0
@@ -493,7 +532,8 @@ class Trainer:
                           batch.get("sparse_all", batch["sparse"]), out["inv_depth"], lambda_d=cfg.lambda_d,
                           lambda_s=cfg.lambda_s, alpha=0.0 if ma else cfg.alpha, lambda_p=cfg.lambda_p,
                           automask=not ma, min_reproj=not ma,
-                          depth_reduction=cfg.depth_reduction, automask_tol=cfg.automask_tol)
+                          depth_reduction=cfg.depth_reduction, automask_tol=cfg.automask_tol,
+                          photo_full_res=cfg.photo_full_res)
 
     def train_step(self, batch: dict) -> dict:
         """One optimiser step; raises :class:`NonFiniteLossError` before touching parameters or optimiser.

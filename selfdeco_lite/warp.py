@@ -21,10 +21,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
-from .geometry import backproject, check_shape, project, transform_points
+from .geometry import backproject, check_shape, pixel_grid, project, transform_points
 
-__all__ = ["pixels_to_grid", "inverse_warp", "ALIGN_CORNERS", "MIN_SOURCE_DEPTH", "INSIDE_TOL"]
+__all__ = ["pixels_to_grid", "inverse_warp", "inverse_warp_multi", "ALIGN_CORNERS", "MIN_SOURCE_DEPTH", "INSIDE_TOL"]
 
 #: The ``grid_sample`` convention used by :func:`inverse_warp` (pixel centres at ``-1`` / ``+1``).
 ALIGN_CORNERS = True
@@ -139,3 +140,108 @@ def inverse_warp(src: Tensor, depth_t: Tensor, T_s_t: Tensor, K: Tensor) -> tupl
     grid = pixels_to_grid(uv, h, w, align_corners=ALIGN_CORNERS)
     warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=ALIGN_CORNERS)
     return torch.where(valid, warped, torch.zeros_like(warped)), valid
+
+
+def inverse_warp_multi(sources: Tensor, depths: Tensor, T_s_t: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`inverse_warp` of S sources with each of N depth maps, batched into one ``grid_sample``.
+
+    The same numbers as ``inverse_warp(sources[s], depths[n], T_s_t[s], K)`` for every ``(n, s)``, up to
+    float round-off, computed with fewer operations: the pose and the intrinsics are folded into one
+    3x3 matrix per source, so every pixel needs a single multiply-add,
+
+    .. math:: \\tilde p_s = D_t(p) \\, (K R_{s\\_t} K^{-1} p_h) + K t_{s\\_t}, \\qquad
+              p_s = (\\tilde p_{s,1}, \\tilde p_{s,2}) / \\tilde p_{s,3}
+
+    (``\\tilde p_{s,3}`` is the point's depth in the source camera, ``K``'s last row being ``(0, 0, 1)``).
+
+    Args:
+        sources: (S, B, C, H, W) source images.
+        depths: (N, B, 1, H, W) target-view depth maps in metres (e.g. one per scale).
+        T_s_t: (S, B, 4, 4) poses mapping target-frame points into each source frame.
+        K: (B, 3, 3) intrinsics at H x W.
+
+    Returns:
+        warped: (N, S, B, C, H, W), 0 where ``valid`` is false.
+        valid: (N, S, B, 1, H, W) bool, as :func:`inverse_warp`'s.
+
+    Convention: as :func:`inverse_warp` (pixel centres at integer coordinates, ``align_corners=True``).
+
+    >>> src, depth = torch.zeros(2, 3, 3, 4, 5), torch.ones(4, 3, 1, 4, 5)
+    >>> T, K = torch.eye(4).expand(2, 3, 4, 4), torch.tensor([[4.0, 0, 2], [0, 4, 1.5], [0, 0, 1]]).expand(3, 3, 3)
+    >>> warped, valid = inverse_warp_multi(src, depth, T, K)
+    >>> warped.shape, valid.shape
+    (torch.Size([4, 2, 3, 3, 4, 5]), torch.Size([4, 2, 3, 1, 4, 5]))
+    """
+    check_shape(sources, ["S", "B", "C", "H", "W"], "sources")
+    s, b, c, h, w = sources.shape
+    check_shape(depths, ["N", b, 1, h, w], "depths")
+    check_shape(T_s_t, [s, b, 4, 4], "T_s_t")
+    check_shape(K, [b, 3, 3], "K")
+    _check_inputs(sources[0], depths[0], T_s_t[0], K)
+    n, hw = depths.shape[0], h * w
+    K = K.to(sources.dtype)
+    T = T_s_t.to(sources.dtype)
+    pix = pixel_grid(h, w, dtype=sources.dtype, device=sources.device).reshape(3, hw)
+    rays = (K @ T[:, :, :3, :3] @ torch.linalg.inv(K)) @ pix  # S x B x 3 x HW
+    offset = K @ T[:, :, :3, 3:]  # S x B x 3 x 1
+    d = depths.reshape(n, b, hw)
+    if d.requires_grad and not (rays.requires_grad or offset.requires_grad):
+        grid, valid = _DepthToGrid.apply(d, rays, offset, h, w)  # hand-written backward (depth only)
+    else:
+        grid, valid = _depth_to_grid(d, rays, offset, h, w)[:2]
+    src = sources.expand(n, s, b, c, h, w).reshape(n * s * b, c, h, w)
+    warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=ALIGN_CORNERS)
+    valid = valid.view(n, s, b, 1, h, w)
+    warped = warped.view(n, s, b, c, h, w)
+    return torch.where(valid, warped, torch.zeros_like(warped)), valid
+
+
+def _depth_to_grid(d: Tensor, rays: Tensor, offset: Tensor, h: int, w: int, slopes: bool = False):
+    """Depths (N, B, HW), rays ``K R K^-1 p`` (S, B, 3, HW), offsets ``K t`` (S, B, 3, 1) -> the sampling
+    grid (N*S*B, H, W, 2), valid (N, S, B, HW) and, with ``slopes``, the derivatives of the grid's x and y
+    with respect to the depth, (N, S, B, HW) each (0 behind the source camera)."""
+    n, b, hw = d.shape
+    s = rays.shape[0]
+    d = d[:, None]  # N x 1 x B x HW
+    a0, a1, a2 = rays.unbind(2)  # S x B x HW
+    c0, c1, c2 = offset.unbind(2)  # S x B x 1
+    z = torch.addcmul(c2, d, a2)  # N x S x B x HW: depth in the source camera
+    zc = z.clamp(min=1e-6)  # the clamp of geometry.project
+    u, v = torch.addcmul(c0, d, a0) / zc, torch.addcmul(c1, d, a1) / zc
+    in_front = z > MIN_SOURCE_DEPTH
+    valid = in_front & (u >= -INSIDE_TOL) & (u <= w - 1 + INSIDE_TOL) & (v >= -INSIDE_TOL) & (v <= h - 1 + INSIDE_TOL)
+    # Points behind the camera project to meaningless coordinates: send them off-image (-> zeros).
+    far = torch.full_like(u, -2.0 * max(h, w))
+    sx, sy = 2.0 / (w - 1), 2.0 / (h - 1)  # pixels_to_grid with align_corners=True
+    grid = torch.stack([torch.where(in_front, u, far) * sx - 1.0, torch.where(in_front, v, far) * sy - 1.0], dim=-1)
+    grid = grid.view(n * s * b, h, w, 2)
+    if not slopes:
+        return grid, valid, None, None
+    zero = torch.zeros_like(u)
+    ku = torch.where(in_front, (a0 - u * a2) * (sx / zc), zero)  # d grid_x / d depth = sx (a0 - u a2) / z
+    kv = torch.where(in_front, (a1 - v * a2) * (sy / zc), zero)
+    return grid, valid, ku, kv
+
+
+class _DepthToGrid(torch.autograd.Function):
+    """:func:`_depth_to_grid` differentiated by hand with respect to the depths only:
+    ``dL/dD = sum_s (dL/dx_s) k_x + (dL/dy_s) k_y`` with the slopes ``k`` saved by forward."""
+
+    @staticmethod
+    def forward(ctx, d: Tensor, rays: Tensor, offset: Tensor, h: int, w: int):  # type: ignore[override]
+        grid, valid, ku, kv = _depth_to_grid(d, rays, offset, h, w, slopes=True)
+        ctx.save_for_backward(ku, kv)
+        ctx.mark_non_differentiable(valid)
+        return grid, valid
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_grid: Tensor, _grad_valid):  # type: ignore[override]
+        ku, kv = ctx.saved_tensors
+        n, s, b, hw = ku.shape
+        g = grad_grid.reshape(n, s, b, hw, 2)
+        per_source = g[..., 0] * ku + g[..., 1] * kv
+        grad = per_source[:, 0]
+        for i in range(1, s):
+            grad = grad + per_source[:, i]
+        return grad, None, None, None, None
