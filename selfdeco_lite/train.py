@@ -169,14 +169,16 @@ class TrainConfig:
 
 
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
-                        lr_halve_every=400, prior="linear", outside_bound=3.0, prior_reach=0.0, holdout=None,
+                        lr_halve_every=400, prior="linear", outside_bound=1.0, prior_reach=0.0, holdout=None,
                         lambda_d=1e-3, offsets=(-1, 1), log_every=10)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
 network learns to correct -- by at most a factor e inside the convex hull of the sparse points, where
-the fill interpolates, and by up to e^3 outside it, where the fill only extrapolates the nearest point
-(``prior``, ``prior_bound``, ``outside_bound``; ``prior_reach = 0``: the bare hull). The untrained
+the fill interpolates, and by at most e outside it too, where the fill only extrapolates the nearest point
+(``prior``, ``prior_bound``, ``outside_bound``; ``prior_reach = 0``: the bare hull). A wider bound outside,
+e^3, let single seeds push dark or textureless regions beyond the sensor to the depth cap (measured in
+``benchmarks/README.md``). The untrained
 network is the fill, and training improves on it. The paper's recipe (the :class:`TrainConfig` defaults)
 stays the one for GPUs."""
 

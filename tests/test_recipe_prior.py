@@ -453,7 +453,7 @@ def test_prior_reach_blends_the_free_output_in_with_the_distance():
 
 def test_cpu_recipe_is_the_fill_correction_everywhere():
     cfg = train.load_config(data="d", recipe="cpu")
-    assert cfg.prior == "linear" and cfg.outside_bound == 3.0 and cfg.prior_reach == 0.0 and cfg.init_depth is None
+    assert cfg.prior == "linear" and cfg.outside_bound == 1.0 and cfg.prior_reach == 0.0 and cfg.init_depth is None
 
 
 def test_cli_recipe_from_a_config_file_is_not_overridden_by_the_flag_default(data_root, tmp_path, monkeypatch):
