@@ -21,19 +21,11 @@ _SUBMODULES = ("baselines", "data", "datasets", "evaluate", "geometry", "io", "k
                "train", "utils", "viz", "warp")
 __all__ = [*_SUBMODULES, "__version__"]
 
-# Modules that moved (one release): ``sd.real_data`` -> ``sd.datasets`` (nyuv2, kitti, mat5); ``sd.download`` ->
-# ``sd.datasets.download``. The old modules still import, and each of their names warns once used.
-_MOVED = {"real_data": "real_data", "download": "download"}
-_MOVED_HOMES = {"real_data": "selfdeco_lite.datasets", "download": "selfdeco_lite.datasets.download"}
-
-
 def __getattr__(name: str):
     """``sd.<module>`` imports the sub-module on first use (it is then an ordinary attribute)."""
     if name in _SUBMODULES:
         return importlib.import_module(f"{__name__}.{name}")  # the import sets the attribute for next time
-    from .utils import moved_names
-
-    return moved_names(__name__, _MOVED, homes=_MOVED_HOMES)(name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:

@@ -48,7 +48,7 @@ from .metrics import (
     to_units,
     unit_labels,
 )
-from .utils import markdown_table, progress_bar, renamed_kwargs
+from .utils import markdown_table, progress_bar
 
 __all__ = ["Predictor", "make_predictor", "predict", "markdown_table", "kitti_interpolate_background",
            "evaluate_folder", "evaluate_regions", "evaluate_nyuv2", "evaluate_kitti", "format_table",
@@ -164,7 +164,6 @@ def _folder_frames(data: str | Path) -> list[tuple[io.SequenceFolder, int]]:
     return [(s, i) for s in seqs for i in range(len(s))]
 
 
-@renamed_kwargs(show_progress="progress")
 def evaluate_folder(data: str | Path, predictor: Predictor, min_depth: float | None = None,
                     max_depth: float | None = None, units: str = "m", limit: int | None = None,
                     progress: bool | None = None, regions: bool = False, far_radius: float = 5.0) -> dict:
@@ -220,7 +219,6 @@ def evaluate_regions(predictors: dict[str, Predictor], data: str | Path, far_rad
     return out
 
 
-@renamed_kwargs(show_progress="progress")
 def evaluate_nyuv2(mat_path: str | Path, predictor: Predictor, split_path: str | Path | None = None,
                    samples: int = 500, seed: int = 0, size: str = "crop", max_depth: float = nyuv2.NYU_MAX_DEPTH,
                    clamp: bool = True, limit: int | None = None, indices: Sequence[int] | None = None,
@@ -269,7 +267,6 @@ def evaluate_nyuv2(mat_path: str | Path, predictor: Predictor, split_path: str |
     return _finish("nyuv2", predictor, "m", per_image, settings, t0)
 
 
-@renamed_kwargs(show_progress="progress")
 def evaluate_kitti(root: str | Path, predictor: Predictor, quantize: bool = True, limit: int | None = None,
                    progress: bool | None = None) -> dict:
     """The KITTI depth-completion validation protocol on ``val_selection_cropped`` (1000 frames, 352x1216).

@@ -28,7 +28,6 @@ import numpy as np
 import torch
 
 from .geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix, validate_intrinsics
-from .utils import moved_names
 
 __all__ = [
     "DEPTH_SCALE",
@@ -476,14 +475,3 @@ def find_sequences(root: str | os.PathLike) -> list[Path]:
         raise FileNotFoundError(f"data folder not found: {root}")
     found = sorted(p.parent for p in root.rglob("intrinsics.txt") if (p.parent / "rgb").is_dir())
     return found
-
-
-# ----------------------------------------------------------------------------- moved names (one release)
-
-__getattr__ = moved_names(__name__, {
-    "Sequence": "io:SequenceFolder",
-    "read_kitti_velodyne": "datasets.kitti:read_kitti_velodyne",
-    "read_kitti_calib": "datasets.kitti:read_kitti_calib",
-    "KittiCalib": "datasets.kitti:KittiCalib",
-    "read_nyuv2_labeled": "datasets.nyuv2:read_nyuv2_labeled",
-})

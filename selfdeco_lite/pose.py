@@ -41,7 +41,6 @@ import numpy as np
 
 from . import keypoints as kp
 from .geometry import validate_intrinsics
-from .utils import moved_names
 
 __all__ = [
     "FAILURE_REASONS",
@@ -622,16 +621,3 @@ def evaluate_poses(estimates: Sequence[PoseEstimate | np.ndarray | None], T_gt: 
 
     return PoseStats(n, k, k / max(n, 1), good / max(n, 1), k - good, q(rot, 50), q(rot, 90), q(tr, 50), q(tr, 90),
                      q(pct, 50))
-
-
-# ----------------------------------------------------------------------------- moved names (one release)
-
-__getattr__ = moved_names(__name__, {
-    "CACHE_FORMAT": "pose_cache:CACHE_FORMAT",
-    "CACHE_VERSION": "pose_cache:CACHE_VERSION",
-    "pose_cache_path": "pose_cache:pose_cache_path",
-    "sequence_fingerprint": "pose_cache:sequence_fingerprint",
-    "precompute_poses": "pose_cache:precompute_poses",
-    "PoseCache": "pose_cache:PoseCache",
-    "read_pose_cache": "pose_cache:read_pose_cache",
-})

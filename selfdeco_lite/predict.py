@@ -17,23 +17,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .train import _TUPLE_KEYS, TrainConfig, build_model, load_checkpoint, upgrade_config
+from .train import _TUPLE_KEYS, TrainConfig, build_model, check_config_version, load_checkpoint
 from .utils import image_to_tensor
 
 __all__ = ["load_model", "ModelPredictor", "load_predictor"]
-
-
-_ARCHITECTURE_BEFORE = {"full_res": False, "pac_in_encoder": False, "prior": None, "prior_reach": 0.0}
-"""How the network was built before these config fields existed (older checkpoints lack them)."""
 
 
 def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu") -> torch.nn.Module:
     """The trained network of a checkpoint (a path, or a dict from :func:`load_checkpoint`), in eval mode
     on ``device``."""
     ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint, map_location=device)
-    saved = upgrade_config(json.loads(ckpt["config"]))  # older checkpoints: sizes were (W, H)
-    for key, before in _ARCHITECTURE_BEFORE.items():  # checkpoints written before the field existed
-        saved.setdefault(key, before)
+    source = "checkpoint" if isinstance(checkpoint, dict) else str(checkpoint)
+    saved = check_config_version(json.loads(ckpt["config"]), source)
     cfg = TrainConfig(**{**saved, "imagenet_weights": None})
     for key in _TUPLE_KEYS:
         if getattr(cfg, key) is not None:

@@ -45,7 +45,7 @@ import torch.distributed as dist
 from . import io
 from .data import AugmentConfig, SequenceDataset, collate
 from .model import RESNET_BLOCKS, VARIANTS
-from .utils import moved_names, progress_enabled
+from .utils import progress_enabled
 
 __all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "DistEnv", "Trainer", "NonFiniteLossError",
            "EpochSampler", "load_config", "train", "load_checkpoint", "build_model"]
@@ -199,25 +199,19 @@ def resolve_recipe(recipe: str, device: str = "auto") -> str:
 _TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout")
 
 CONFIG_VERSION = 2
-"""Version 1 (before selfdeco_lite 0.2) stored ``size`` and ``crop`` as (W, H); version 2 stores (H, W)."""
+"""The conventions a stored config follows (sizes are (H, W)); a config of any other version is refused."""
 
 
-def upgrade_config(values: dict) -> dict:
-    """A config written by the library (a checkpoint's or a run's ``config.json``) in today's conventions.
+def check_config_version(values: dict, source: str = "config") -> dict:
+    """``values`` (a checkpoint's or a run's ``config.json``) with its ``config_version`` checked.
 
-    Configs without ``config_version`` are version 1, whose ``size`` and ``crop`` are (W, H): they are flipped.
+    A config without one is read as this version; another version raises a ``ValueError`` naming ``source``.
     """
-    out = dict(values)
-    version = int(out.get("config_version", 1))
-    if version > CONFIG_VERSION:
-        raise ValueError(f"config_version {version} is newer than this library's {CONFIG_VERSION}; "
-                         "update selfdeco_lite")
-    if version == 1:
-        for key in ("size", "crop"):
-            if out.get(key) is not None:
-                out[key] = list(out[key])[::-1]
-    out["config_version"] = CONFIG_VERSION
-    return out
+    version = int(values.get("config_version", CONFIG_VERSION))
+    if version != CONFIG_VERSION:
+        raise ValueError(f"{source}: config_version {version}, but this library reads version {CONFIG_VERSION} "
+                         "(sizes as [H, W]); write the config again with this version")
+    return {**values, "config_version": CONFIG_VERSION}
 
 
 def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[str] = (), default_recipe: str = "paper",
@@ -226,8 +220,7 @@ def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[st
     ``.json`` file, then ``overrides`` (``None`` values ignored), then the fields named in ``clear``
     set to ``None`` (the command line's ``--field none``).
 
-    Sizes (``size``, ``crop``) are (H, W). A file that sets one needs ``config_version`` (2; 1 = the old
-    (W, H) order, converted), so an old file is never read with its axes swapped.
+    Sizes (``size``, ``crop``) are (H, W).
 
     The recipe is ``overrides["recipe"]``, else the file's ``recipe``, else ``default_recipe`` (the
     command line passes ``auto``); ``auto`` is
@@ -244,11 +237,7 @@ def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[st
             values = tomllib.loads(path.read_text())
         else:
             values = json.loads(path.read_text())
-        if "config_version" not in values and any(values.get(k) is not None for k in ("size", "crop")):
-            raise ValueError(f"{path}: sizes in config files are (H, W) since config_version 2, and this file has no "
-                             f"config_version, so its size / crop may be the old (W, H); write them as [H, W] and add "
-                             f"config_version = {CONFIG_VERSION} (or config_version = 1 to keep (W, H) values)")
-        values = upgrade_config(values) if "config_version" in values else values
+        values = check_config_version(values, str(path))
     values.update({k: v for k, v in overrides.items() if v is not None})
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(values) - names)
@@ -679,12 +668,3 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
-
-
-# ----------------------------------------------------------------------------- moved names (one release)
-
-__getattr__ = moved_names(__name__, {
-    "load_model": "predict:load_model",
-    "ModelPredictor": "predict:ModelPredictor",
-    "load_predictor": "predict:load_predictor",
-})

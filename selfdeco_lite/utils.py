@@ -8,21 +8,17 @@ notebooks set it, so their stored outputs hold no bars). Only :func:`progress_en
 
 from __future__ import annotations
 
-import functools
 import hashlib
-import importlib
 import os
 import sys
-import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "PROGRESS_ENV", "file_digest", "sha256_file", "image_to_tensor",
-           "markdown_table", "markdown_header", "markdown_row", "progress_enabled", "progress_bar", "renamed_kwargs",
-           "moved_names"]
+           "markdown_table", "markdown_header", "markdown_row", "progress_enabled", "progress_bar"]
 
 #: Channel mean and standard deviation of ImageNet's RGB images in [0, 1] (torchvision's normalisation).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -111,50 +107,3 @@ def progress_bar(iterable: Iterable | None = None, total: int | None = None, des
 
     return tqdm(iterable, total=total, desc=desc, disable=not progress_enabled(enabled), file=sys.stderr,
                 dynamic_ncols=True, **kw)
-
-
-# ----------------------------------------------------------------------------- deprecations (one release)
-
-
-def renamed_kwargs(**renames: str) -> Callable:
-    """Decorator: accept old keyword names for one release, with a ``DeprecationWarning``.
-
-    ``@renamed_kwargs(show_progress="progress")`` maps ``f(show_progress=x)`` to ``f(progress=x)``.
-    """
-
-    def deco(fn: Callable) -> Callable:
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            for old, new in renames.items():
-                if old in kwargs:
-                    if new in kwargs:
-                        raise TypeError(f"{fn.__name__}: give {new!r}, not both {old!r} and {new!r}")
-                    warnings.warn(f"{fn.__name__}({old}=...) is deprecated; use {new}=...", DeprecationWarning,
-                                  stacklevel=2)
-                    kwargs[new] = kwargs.pop(old)
-            return fn(*args, **kwargs)
-
-        return wrapper
-
-    return deco
-
-
-def moved_names(module: str, moved: dict[str, str], homes: dict[str, str] | None = None) -> Callable[[str], object]:
-    """A module ``__getattr__`` that resolves names moved elsewhere, with a ``DeprecationWarning``.
-
-    ``moved`` maps an old name to ``"new.module:new_name"`` (package-relative, e.g.
-    ``"datasets.kitti:read_kitti_calib"``; ``"datasets.kitti"`` alone for a module). The target is imported
-    only when the old name is used, so a deprecated alias adds no import edge (and no cycle) to the package.
-    ``homes`` overrides the new home the warning names (for a shim module whose names moved to several places).
-    """
-
-    def __getattr__(name: str):
-        if name not in moved:
-            raise AttributeError(f"module {module!r} has no attribute {name!r}")
-        target, _, attr = moved[name].partition(":")
-        new = (homes or {}).get(name) or f"selfdeco_lite.{target}" + (f".{attr}" if attr else "")
-        warnings.warn(f"{module}.{name} is deprecated (moved); use {new}", DeprecationWarning, stacklevel=2)
-        mod = importlib.import_module(f"selfdeco_lite.{target}")
-        return getattr(mod, attr) if attr else mod
-
-    return __getattr__

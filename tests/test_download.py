@@ -373,12 +373,3 @@ def test_prepare_nyuv2_from_a_file_mirror(tmp_path, capsys):
     seq = io.read_sequence(root / "sequences" / "train" / "bedroom_0001")
     assert len(seq) == 2 and int((seq.frame(1).sparse > 0).sum()) == 100
     assert "1 training scenes with 2 frames, 654 val/official frames" in capsys.readouterr().out
-
-
-def test_the_old_keyword_still_works_with_a_warning(tmp_path):
-    src = tmp_path / "src.bin"
-    src.write_bytes(PAYLOAD)
-    with pytest.warns(DeprecationWarning, match=r"show_progress=\.\.\.\) is deprecated; use progress"):
-        assert dl.download(src.as_uri(), tmp_path / "d.bin", show_progress=False) == tmp_path / "d.bin"
-    with pytest.raises(TypeError, match="not both"):
-        dl.download(src.as_uri(), tmp_path / "e.bin", show_progress=False, progress=False)

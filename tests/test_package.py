@@ -27,8 +27,7 @@ def import_graph() -> dict[str, set[str]]:
     """``module -> modules of the package it imports``, at any depth of its code (function-level imports too).
 
     A module's own ancestors (``from . import x`` names the package) are not edges: importing a sub-module
-    always runs its package's ``__init__`` first, which is not a cycle in the design. Deprecated names resolve
-    through ``utils.moved_names`` by ``importlib`` at use time, so they add no edge (by design)."""
+    always runs its package's ``__init__`` first, which is not a cycle in the design."""
     mods = _modules()
     graph: dict[str, set[str]] = {m: set() for m in mods}
     for m, path in mods.items():
@@ -107,46 +106,20 @@ def test_concept_modules_name_their_notebook(name):
     assert "Notebook" in doc and named, f"selfdeco_lite.{name}'s docstring names no notebook of {sorted(NOTEBOOKS)}"
 
 
-MOVED = [
-    ("selfdeco_lite.real_data", "read_nyuv2_labeled", "selfdeco_lite.datasets.nyuv2"),
-    ("selfdeco_lite.real_data", "convert_kitti_drive", "selfdeco_lite.datasets.kitti"),
-    ("selfdeco_lite.real_data", "read_mat5", "selfdeco_lite.datasets.mat5"),
-    ("selfdeco_lite.download", "download", "selfdeco_lite.datasets.download"),
-    ("selfdeco_lite.download", "progress", "selfdeco_lite.utils"),
-    ("selfdeco_lite.io", "read_kitti_calib", "selfdeco_lite.datasets.kitti"),
-    ("selfdeco_lite.io", "Sequence", "selfdeco_lite.io"),
-    ("selfdeco_lite.pose", "precompute_poses", "selfdeco_lite.pose_cache"),
-    ("selfdeco_lite.pose", "read_pose_cache", "selfdeco_lite.pose_cache"),
-    ("selfdeco_lite.train", "ModelPredictor", "selfdeco_lite.predict"),
-    ("selfdeco_lite.train", "load_model", "selfdeco_lite.predict"),
-]
-
-
-@pytest.mark.parametrize("module, name, home", MOVED)
-def test_moved_names_resolve_with_a_deprecation_warning(module, name, home):
-    mod = importlib.import_module(module)
-    with pytest.warns(DeprecationWarning, match=home.replace(".", r"\.")):
-        obj = getattr(mod, name)
-    assert obj.__module__ == home or home == "selfdeco_lite.utils"
-
-
-def test_moved_modules_resolve_from_the_package(monkeypatch):
-    monkeypatch.delattr(sd, "real_data", raising=False)  # an earlier import of the shim sets the attribute
-    with pytest.warns(DeprecationWarning, match=r"selfdeco_lite\.datasets"):
-        rd = sd.real_data
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        assert rd.NYU_K is sd.datasets.nyuv2.NYU_K
-    with pytest.raises(AttributeError, match="no attribute 'nonexistent'"):
-        _ = sd.io.nonexistent
+def test_unknown_names_raise_attribute_error():
+    """Every name has one home: the package resolves its modules and nothing else."""
+    assert sd.io is importlib.import_module("selfdeco_lite.io")
+    for obj, name in ((sd, "real_data"), (sd, "download"), (sd, "nonexistent"), (sd.io, "Sequence")):
+        with pytest.raises(AttributeError, match=f"no attribute '{name}'"):
+            getattr(obj, name)
 
 
 def test_the_library_uses_no_deprecated_name():
-    """Importing every module with DeprecationWarnings as errors: none of the library's own code uses a moved name."""
+    """Importing every module with DeprecationWarnings as errors: the library uses no deprecated API."""
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)
         for name in _modules():
-            if name not in ("selfdeco_lite.real_data", "selfdeco_lite.download", "selfdeco_lite.__main__"):
+            if name != "selfdeco_lite.__main__":
                 importlib.import_module(name)
 
 

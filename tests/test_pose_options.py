@@ -1,4 +1,4 @@
-"""Issue #14 options of the pose pipeline: exact matching, robust PnP solvers, failure reasons, feature
+"""Options of the pose pipeline: exact matching, robust PnP solvers, failure reasons, feature
 reuse and ``benchmarks/pose_bench.py --data``."""
 
 from __future__ import annotations
@@ -148,7 +148,7 @@ def test_pose_bench_data_on_a_tiny_synthetic_folder(tiny_dataset, capsys):
         {"ratio": None, "mutual": True, "radius": 6, "pnp": "magsac", "detector": {"upscale": 3}}
 
 
-# ----------------------------------------------------------------------------- speed work of #14: same answers
+# ----------------------------------------------------------------------------- faster paths: same answers
 
 
 def _lift_reference(uv, sparse, K, radius, max_depth_spread=None):

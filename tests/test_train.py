@@ -91,12 +91,11 @@ def test_load_config_from_files_and_overrides(tmp_path):
     toml.write_text('config_version = 2\ndata = "d"\nsize = [48, 64]\nbatch_size = 3\nbetas = [0.8, 0.9]\n')
     cfg = load_config(toml, batch_size=None, lr=2e-4)
     assert cfg.size == (48, 64) and cfg.betas == (0.8, 0.9) and cfg.batch_size == 3 and cfg.lr == 2e-4
-    old = tmp_path / "old.toml"  # a file from before (H, W): refused unless it says which order it uses
-    old.write_text('data = "d"\nsize = [64, 48]\n')
-    with pytest.raises(ValueError, match=r"config_version.*\(W, H\)"):
-        load_config(old)
-    old.write_text('config_version = 1\ndata = "d"\nsize = [64, 48]\ncrop = [32, 24]\n')
-    assert load_config(old).size == (48, 64) and load_config(old).crop == (24, 32)
+    other = tmp_path / "other.toml"  # a config of another convention is refused, never read with swapped axes
+    other.write_text('config_version = 1\ndata = "d"\nsize = [64, 48]\n')
+    with pytest.raises(ValueError, match=r"other.toml: config_version 1.*version 2"):
+        load_config(other)
+    assert load_config(toml.write_text('data = "d"\nsize = [48, 64]\n') and toml).size == (48, 64)
     js = tmp_path / "run.json"
     js.write_text(json.dumps({"data": "d", "offsets": [-2, 2]}))
     assert load_config(js, batch_size=5).offsets == (-2, 2)

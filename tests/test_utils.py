@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import warnings
 
 import numpy as np
 import pytest
@@ -45,16 +44,3 @@ def test_one_progress_switch(monkeypatch):
     monkeypatch.setenv(utils.PROGRESS_ENV, "0")  # the notebooks' process-wide off switch wins
     assert not utils.progress_enabled() and not utils.progress_enabled(True)
     assert list(utils.progress_bar(range(3), enabled=True)) == [0, 1, 2]
-
-
-def test_renamed_kwargs():
-    @utils.renamed_kwargs(old="new")
-    def f(new=0):
-        return new
-
-    assert f(new=2) == 2
-    with pytest.warns(DeprecationWarning, match=r"f\(old=\.\.\.\) is deprecated; use new"):
-        assert f(old=3) == 3
-    with pytest.raises(TypeError, match="not both"), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        f(old=1, new=2)

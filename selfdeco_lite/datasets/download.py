@@ -33,7 +33,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..utils import file_digest, progress_bar, renamed_kwargs
+from ..utils import file_digest, progress_bar
 
 __all__ = ["Resource", "human_size", "free_space", "check_disk_space",
            "print_plan", "confirm", "verify_file", "download", "archive_members",
@@ -186,7 +186,6 @@ def _total_from_headers(headers, status: int | None, offset: int) -> int | None:
     return int(length) + (offset if status == 206 else 0)
 
 
-@renamed_kwargs(show_progress="progress")
 def download(url: str, dest: str | os.PathLike, size: int | None = None, sha256: str | None = None,
              md5: str | None = None, progress: bool | None = None, retries: int = 5, timeout: float = 60.0,
              backoff: float = 2.0, chunk_size: int = 1 << 20, opener: Callable = urllib.request.urlopen) -> Path:
@@ -384,7 +383,6 @@ def archive_members(archive: str | os.PathLike) -> list[tuple[str, str, str | No
         raise ValueError(f"{archive}: not a readable tar or zip archive ({e})") from None
 
 
-@renamed_kwargs(show_progress="progress")
 def safe_extract(archive: str | os.PathLike, dest: str | os.PathLike, progress: bool | None = None) -> list[Path]:
     """Extract a tar (``.tar``, ``.tar.gz``, ``.tgz``, ``.tar.bz2``, ``.tar.xz``) or zip archive safely.
 
@@ -422,7 +420,6 @@ def safe_extract(archive: str | os.PathLike, dest: str | os.PathLike, progress: 
     return out
 
 
-@renamed_kwargs(show_progress="progress")
 def extract_once(archive: str | os.PathLike, dest: str | os.PathLike, progress: bool | None = None) -> Path:
     """:func:`safe_extract` unless ``dest/.extracted-<archive name>`` says it was done; returns ``dest``."""
     archive, dest = Path(archive), Path(dest)

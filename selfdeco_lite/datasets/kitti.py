@@ -22,7 +22,7 @@ import numpy as np
 
 from .. import io
 from ..geometry import validate_intrinsics
-from ..utils import progress_bar, renamed_kwargs
+from ..utils import progress_bar
 
 __all__ = [
     "read_kitti_velodyne", "read_kitti_calib", "KittiCalib",
@@ -220,7 +220,6 @@ def _runs(ids: list[int]) -> list[list[int]]:
     return runs
 
 
-@renamed_kwargs(show_progress="progress")
 def convert_kitti_drive(raw_root: str | os.PathLike, depth_root: str | os.PathLike, drive: str,
                         out: str | os.PathLike, camera: int = 2, max_frames: int | None = None,
                         progress: bool | None = None) -> list[Path]:

@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import io
 from ..geometry import crop_intrinsics, resize_intrinsics, sample_sparse
-from ..utils import progress_bar, renamed_kwargs
+from ..utils import progress_bar
 from .mat5 import read_mat5
 
 __all__ = [
@@ -262,7 +262,6 @@ def _natural_key(p: Path):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
 
 
-@renamed_kwargs(show_progress="progress")
 def convert_nyuv2_h5(src: str | os.PathLike, out: str | os.PathLike, split: str = "train", samples: int = 500,
                      seed: int = 0, size: str = "crop", scenes: Sequence[str] | None = None,
                      max_frames: int | None = None, progress: bool | None = None) -> list[Path]:
