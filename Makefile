@@ -40,13 +40,18 @@ test-lib: setup
 test-notebooks: setup  # nbval's settings: notebooks/conftest.py
 	$(BIN)/python -m pytest --nbval notebooks/ --durations=10
 
-## Open the notebooks in JupyterLab (http://localhost:8888).
+## Open the notebooks in JupyterLab (http://localhost:8888). As root (e.g. in a Docker container) Jupyter
+## refuses to start without --allow-root, so it is added when `id -u` is 0 (LAB_UID overrides the uid).
+LAB_UID ?= $(shell id -u)
+LAB_FLAGS := $(if $(filter 0,$(strip $(LAB_UID))),--allow-root)
 lab: setup
-	$(BIN)/jupyter lab --notebook-dir=notebooks
+	$(BIN)/jupyter lab --notebook-dir=notebooks $(LAB_FLAGS)
 
-## Re-execute every notebook top to bottom and store its outputs (what nbval then compares).
+## Re-execute every notebook top to bottom and store its outputs (what nbval then compares); writes each
+## measured run time into the notebook's header and README.md's notebook table. NOTEBOOKS=... runs some.
+NOTEBOOKS ?=
 notebooks: setup
-	$(BIN)/python tools/run_notebooks.py
+	$(BIN)/python tools/run_notebooks.py $(NOTEBOOKS)
 
 clean:
 	rm -rf runs/ .pytest_cache build *.egg-info

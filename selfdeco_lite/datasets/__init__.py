@@ -5,6 +5,8 @@
 * :mod:`~selfdeco_lite.datasets.kitti` -- raw Velodyne scans and calibration, the depth-completion
   ``val_selection_cropped`` files, raw drives + annotated depth -> sequence folders.
 * :mod:`~selfdeco_lite.datasets.mat5` -- a minimal MATLAB v5 reader (for ``splits.mat``).
+* :mod:`~selfdeco_lite.datasets.imagenet` -- torchvision's ImageNet ResNet weights: the cache, the hash check,
+  what ``imagenet_weights="auto"`` resolves to.
 * :mod:`~selfdeco_lite.datasets.download` -- resumable, verified downloads and safe archive extraction, used by
   ``data_scripts/`` (nothing in the library downloads by itself).
 
@@ -12,6 +14,6 @@ Everything converts into the package's sequence folder (:mod:`selfdeco_lite.io`)
 reads. Notebook: 08_evaluation_nyuv2_kitti (both benchmarks on files in the official formats).
 """
 
-from . import download, kitti, mat5, nyuv2
+from . import download, imagenet, kitti, mat5, nyuv2
 
-__all__ = ["download", "kitti", "mat5", "nyuv2"]
+__all__ = ["download", "imagenet", "kitti", "mat5", "nyuv2"]
