@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo lint test test-fast test-lib test-notebooks lab notebooks pretrained clean
+.PHONY: setup demo lint test test-fast test-lib test-notebooks lab notebooks pretrained pretrained-real clean
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,12 @@ demo: setup
 ## The shipped synthetic-rooms model (selfdeco_lite/weights/): about 20 CPU minutes; rewrites its model card.
 pretrained: setup
 	$(BIN)/python -m selfdeco_lite pretrained
+
+## The shipped real-frames model (selfdeco_lite/weights/real_indoor.pt): needs the real indoor video's frames
+## 0-279 (REAL_SOURCE, a sequence folder with gt/; not shipped); about 25 CPU minutes; rewrites its model card.
+REAL_SOURCE ?= ../shared/data/real_indoor/hololens_train
+pretrained-real: setup
+	$(BIN)/python -m selfdeco_lite pretrained --model real --source $(REAL_SOURCE)
 
 ## The linter (ruff, settings in pyproject.toml): the library, tests, notebooks, benchmarks and scripts.
 lint: setup

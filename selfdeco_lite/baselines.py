@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from .config import BASELINES, FILLS  # defined in config (torch-free, for the CLI)
+
 __all__ = ["DIAMOND_KERNEL_5", "nearest_fill", "linear_fill", "fill", "prior_maps", "FILLS", "ip_basic", "Baseline",
            "make_baseline", "BASELINES"]
 
@@ -168,10 +170,6 @@ def _linear_and_hull(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(inside, values, near).astype(np.float32), inside
 
 
-FILLS = ("nearest", "linear")
-"""Classical fills usable as the network's prior (:func:`fill`, :func:`prior_maps`)."""
-
-
 def fill(sparse: np.ndarray, method: str = "linear") -> np.ndarray:
     """A dense classical fill of ``sparse`` (H, W) metres by ``method`` (one of :data:`FILLS`)."""
     if method == "nearest":
@@ -301,10 +299,6 @@ class Baseline:
     def describe(self) -> str:
         args = ", ".join(f"{k}={v}" for k, v in self.kwargs.items())
         return f"{self.name}({args})" if args else self.name
-
-
-BASELINES = ("nn", "linear", "ipbasic")
-"""Names accepted by :func:`make_baseline` and ``python -m selfdeco_lite evaluate --baseline``."""
 
 
 def make_baseline(name: str, max_depth: float = 100.0, **kwargs) -> Baseline:

@@ -7,25 +7,45 @@ Commands:
     train       train SelfDeco (self-supervised), a Ma et al. 2019-style or a supervised baseline
     predict     complete one sparse depth map with a trained checkpoint
     evaluate    depth metrics of a model or a classical baseline (folder, NYUv2 or KITTI protocol)
-    pretrained  rebuild the shipped synthetic-rooms model and its model card
+    pretrained  rebuild a shipped model (synthetic rooms or real frames) and its model card
     sparsify    re-make the sparse depth of sequence folders from their gt (virtual LiDAR or uniform samples)
 
 Every command is registered the same way: ``_add_<command>(sub)`` declares its arguments and sets
 ``func=_run_<command>``, which returns the exit code. Exit codes: 0 success; 1 an error in the inputs or
-while running (a message on stderr, no traceback); 2 a usage error (argparse's); 3 training stopped on a
-non-finite loss. Choices come from the library (``model.VARIANTS`` through ``TrainConfig``,
-``keypoints.METHODS``, ``baselines.BASELINES``), never from copied lists.
+while running (a message on stderr, no traceback; a full disk included); 2 a usage error (argparse's); 3
+training stopped on a non-finite loss; 130 interrupted: ``train`` pauses on Ctrl-C or SIGTERM (it writes the
+checkpoint of the current step and ``--resume`` continues; a second Ctrl-C aborts at once), every other command
+stops at once (``poses`` and ``pretrained`` resume where they were). Choices come from the
+library (``config.VARIANTS`` through ``TrainConfig``, ``config.METHODS``, ``config.BASELINES``), never from
+copied lists.
+
+The parser needs no torch: :mod:`selfdeco_lite.config` holds ``TrainConfig`` and the choice lists, and
+:func:`main` declares only the arguments of the command it runs (``--help`` alone declares none), so
+``python -m selfdeco_lite --help`` and ``... train --help`` answer without importing the numerical stack.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
-from . import baselines, keypoints
+from . import config
 
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_NONFINITE = 0, 1, 2, 3
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_NONFINITE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+SUMMARIES = {
+    "synth": "write synthetic indoor sequence folder(s)",
+    "demo": "run the main job on the synthetic default",
+    "poses": "pre-compute relative poses (keypoints + PnP-RANSAC on sparse depth) for training",
+    "train": "train a depth-completion network (self-supervised by default)",
+    "predict": "complete one sparse depth map with a trained model",
+    "evaluate": "evaluate a checkpoint or a classical baseline (folder, NYUv2 or KITTI protocol)",
+    "pretrained": "rebuild a shipped model (synthetic rooms or real frames) and its model card",
+    "sparsify": "re-make the sparse depth of sequence folders from their gt",
+}
+"""Each command's one-line summary (its line in the top-level ``--help``)."""
 
 IPBASIC_KITTI_CAP = 100.0
 """IP-Basic's depth cap (metres) when the protocol has none: its published KITTI setting."""
@@ -46,7 +66,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def _add_synth(sub: argparse._SubParsersAction) -> None:
     """synth OUT [--frames N] [--size WxH] ..."""
-    s = sub.add_parser("synth", help="write synthetic indoor sequence folder(s)",
+    s = sub.add_parser("synth", help=SUMMARIES["synth"],
                        description="Render a synthetic indoor sequence (textured room, textureless ceiling, a moving "
                                    "object, handheld camera, multi-beam LiDAR) and write it as a sequence folder.")
     s.add_argument("out", type=Path, help="output sequence folder (or parent folder with --sequences > 1)")
@@ -85,7 +105,7 @@ def _run_synth(args: argparse.Namespace) -> int:
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     """demo [--out DIR] [--steps N]"""
-    d = sub.add_parser("demo", help="run the main job on the synthetic default",
+    d = sub.add_parser("demo", help=SUMMARIES["demo"],
                        description="Synthesise sequences, run every stage that exists end to end and write figures "
                                    "and a metrics table under OUT.")
     d.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
@@ -98,8 +118,22 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 def _run_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    run_demo(Path(args.out), seed=args.seed, progress=not args.quiet, train_steps=args.steps)
+    with _interrupts_stop_training():
+        run_demo(Path(args.out), seed=args.seed, progress=not args.quiet, train_steps=args.steps)
     return EXIT_OK
+
+
+@contextmanager
+def _interrupts_stop_training():
+    """For commands that go on with the trained model after ``Trainer.fit`` (demo): Ctrl-C stops
+    them at once, as before, instead of pausing the training and evaluating or exporting a half-trained model."""
+    from .train import Trainer
+
+    previous, Trainer.pause_on_interrupt = Trainer.pause_on_interrupt, False
+    try:
+        yield
+    finally:
+        Trainer.pause_on_interrupt = previous
 
 
 # ----------------------------------------------------------------------------- poses
@@ -107,14 +141,14 @@ def _run_demo(args: argparse.Namespace) -> int:
 def _add_poses(sub: argparse._SubParsersAction) -> None:
     """poses DATA [--method xfeat] [--offsets -1 1] ..."""
     p = sub.add_parser(
-        "poses", help="pre-compute relative poses (keypoints + PnP-RANSAC on sparse depth) for training",
+        "poses", help=SUMMARIES["poses"],
         description="Estimate T_s_t for every frame and offset of every sequence folder under DATA and cache them in "
                     "<seq>/poses_pnp_<method>.json (resumable; training reads the cache).")
     p.add_argument("data", type=Path, help="a sequence folder or a folder of them")
-    p.add_argument("--method", choices=keypoints.METHODS, default=keypoints.DEFAULT_METHOD,
+    p.add_argument("--method", choices=config.METHODS, default=config.DEFAULT_METHOD,
                    help="keypoints (default: %(default)s)")
     p.add_argument("--offsets", type=int, nargs="+", default=[-1, 1], help="source offsets (default: -1 1)")
-    p.add_argument("--max-keypoints", type=int, default=keypoints.DEFAULT_MAX_KEYPOINTS,
+    p.add_argument("--max-keypoints", type=int, default=config.DEFAULT_MAX_KEYPOINTS,
                    help="per image (default: %(default)s)")
     p.add_argument("--weights", type=Path, default=None, help="weights file (required for r2d2: r2d2_WASF_N16.pt)")
     p.add_argument("--device", default="cpu", help="torch device for xfeat / r2d2 (default: cpu)")
@@ -150,14 +184,12 @@ _CLEARED = object()  # "--field none": set the field to None, whatever the recip
 
 
 def _config_fields():
-    """``(field, resolved type)`` of every :class:`~selfdeco_lite.train.TrainConfig` field that is a flag."""
+    """``(field, resolved type)`` of every :class:`~selfdeco_lite.config.TrainConfig` field that is a flag."""
     import dataclasses
     import typing
 
-    from .train import TrainConfig
-
-    hints = typing.get_type_hints(TrainConfig)
-    return [(f, hints[f.name]) for f in dataclasses.fields(TrainConfig)
+    hints = typing.get_type_hints(config.TrainConfig)
+    return [(f, hints[f.name]) for f in dataclasses.fields(config.TrainConfig)
             if f.name not in ("data", "out") and f.metadata.get("cli", True)]
 
 
@@ -209,18 +241,16 @@ class _TupleOrNone(argparse.Action):
 
 
 def _default_text(name: str, default) -> str:
-    from .train import RECIPES
-
     show = lambda v: _NONE if v is None else (" ".join(map(str, v)) if isinstance(v, tuple) else str(v))  # noqa: E731
     text = f"default: {show(default)}"
-    for recipe, values in RECIPES.items():
+    for recipe, values in config.RECIPES.items():
         if name in values and values[name] != default:
             text += f"; {recipe} recipe: {show(values[name])}"
     return text
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """One flag per :class:`~selfdeco_lite.train.TrainConfig` field, help and defaults taken from the dataclass.
+    """One flag per :class:`~selfdeco_lite.config.TrainConfig` field, help and defaults taken from the dataclass.
 
     ``field_name`` -> ``--field-name``; booleans get ``--name / --no-name``; optional fields accept
     ``none``; tuples take several values; sizes are ``WxH``. A flag not given leaves the field to the
@@ -256,7 +286,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
     """train DATA --out RUN [every TrainConfig field as a flag]"""
-    t = sub.add_parser("train", help="train a depth-completion network (self-supervised by default)",
+    t = sub.add_parser("train", help=SUMMARIES["train"],
                        description="Train SelfDeco on sequence folders (python -m selfdeco_lite poses DATA first for "
                                    "--pose pnp). Every TrainConfig field is a flag; flags override --config (a .toml "
                                    "or .json file of TrainConfig fields), which overrides the recipe (--recipe auto: "
@@ -266,14 +296,15 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--out", type=Path, required=True,
                    help="run folder: checkpoint.pt, config.json, log.csv, curves.png")
     t.add_argument("--config", type=Path, help="TOML/JSON file with TrainConfig fields")
-    t.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt exactly where it stopped")
+    t.add_argument("--resume", action="store_true",
+                   help="continue OUT/checkpoint.pt exactly where it stopped (Ctrl-C pauses a run: it writes the "
+                        "checkpoint of the current step and exits 130); OUT/checkpoint.prev.pt if that is damaged")
     add_config_arguments(t)
     t.set_defaults(func=_run_train)
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from .train import NonFiniteLossError, load_config, train
-
+    """Trains; exit :data:`EXIT_INTERRUPTED` after an interrupt (the trainer's line says how to continue)."""
     given, cleared = {}, []
     for f, _ in _config_fields():
         value = getattr(args, f.name, None)
@@ -281,15 +312,19 @@ def _run_train(args: argparse.Namespace) -> int:
             cleared.append(f.name)
         elif value is not None:
             given[f.name] = value
-    cfg = load_config(args.config, clear=cleared, default_recipe="auto", data=str(args.data), out=str(args.out),
-                      **given)
+    cfg = config.load_config(args.config, clear=cleared, default_recipe="auto", data=str(args.data),
+                             out=str(args.out), **given)
     print(f"recipe: {cfg.recipe} ({cfg.encoder} x{cfg.width:g}, {cfg.variant}, prior {cfg.prior or 'none'}, "
           f"lr {cfg.lr:g}, batch {cfg.batch_size}, device {cfg.device})", flush=True)
+    from .train import NonFiniteLossError, train
+
     try:
-        last = train(cfg, resume=args.resume)
+        last = train(cfg, resume=args.resume, resume_hint="`--resume`")
     except NonFiniteLossError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_NONFINITE
+    if last["interrupted"]:
+        return EXIT_INTERRUPTED
     print(f"done: step {last.get('step', '?')}, checkpoint {Path(cfg.out) / 'checkpoint.pt'}")
     return EXIT_OK
 
@@ -298,7 +333,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:
     """predict --checkpoint C --rgb IMG --sparse PNG --out PNG"""
-    p = sub.add_parser("predict", help="complete one sparse depth map with a trained model",
+    p = sub.add_parser("predict", help=SUMMARIES["predict"],
                        description="Run a trained checkpoint on one RGB image and its sparse depth PNG "
                                    "(uint16, m x 256) and write the dense depth as a PNG in the same encoding.")
     p.add_argument("--checkpoint", type=Path, required=True, help="RUN/checkpoint.pt")
@@ -328,7 +363,7 @@ def _run_predict(args: argparse.Namespace) -> int:
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     """evaluate DATA (--checkpoint C | --baseline B) [--protocol folder|nyuv2|kitti] ..."""
     p = sub.add_parser(
-        "evaluate", help="evaluate a checkpoint or a classical baseline (folder, NYUv2 or KITTI protocol)",
+        "evaluate", help=SUMMARIES["evaluate"],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Evaluate depth completion and print a metrics table (mean over images).\n\n"
                     "protocols and DATA:\n"
@@ -340,7 +375,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("data", type=Path, metavar="DATA", help="data to evaluate on (see the protocols above)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path, metavar="C", help="a trained model's checkpoint.pt")
-    src.add_argument("--baseline", choices=baselines.BASELINES,
+    src.add_argument("--baseline", choices=config.BASELINES,
                      help="a classical baseline: nearest-neighbour fill or IP-Basic")
     p.add_argument("--protocol", choices=("folder", "nyuv2", "kitti"), default="folder", help="default: folder")
     p.add_argument("--samples", type=int, default=500, metavar="N",
@@ -423,26 +458,42 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- pretrained
 
 def _add_pretrained(sub: argparse._SubParsersAction) -> None:
-    """pretrained [--out DIR] [--work DIR] [--steps N]"""
-    from .pretrained import RECIPE, ROOT
-
-    p = sub.add_parser("pretrained", help="build the shipped synthetic-rooms model and its model card",
-                       description="Synthesise the rooms of pretrained.RECIPE, cache PnP poses, train the CPU "
-                                   "recipe self-supervised, export float16 weights and write the model card.")
-    p.add_argument("--out", type=Path, default=ROOT, help=f"weights and card folder (default {ROOT})")
-    p.add_argument("--work", type=Path, default=Path("runs/pretrained"),
-                   help="data and training run (default runs/pretrained; an interrupted build resumes)")
-    p.add_argument("--steps", type=int, default=None, help=f"training steps (default {RECIPE['steps']})")
+    """pretrained [--model synthetic|real] [--source DIR] [--out DIR] [--work DIR] [--steps N]"""
+    p = sub.add_parser("pretrained", help=SUMMARIES["pretrained"],
+                       description="Rebuild a shipped model: synthetic (synthesise the rooms of pretrained.RECIPE) or "
+                                   "real (frames 0-209 of the real indoor video --source, LiDAR-resampled: "
+                                   "pretrained.REAL_RECIPE); cache PnP poses, train the CPU recipe self-supervised, "
+                                   "export float16 weights and write the model card. An interrupted build (Ctrl-C "
+                                   "writes a checkpoint) resumes when run again.")
+    p.add_argument("--model", choices=("synthetic", "real"), default="synthetic",
+                   help="which shipped model (default synthetic)")
+    p.add_argument("--source", type=Path, default=None,
+                   help="real: the video's sequence folder with frames 0-279 and gt/ (hololens_train)")
+    p.add_argument("--out", type=Path, default=None, help="weights and card folder (default: the package's weights/)")
+    p.add_argument("--work", type=Path, default=None,
+                   help="data and training run (default runs/pretrained or runs/pretrained_real)")
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: the recipe's)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_run_pretrained)
 
 
 def _run_pretrained(args: argparse.Namespace) -> int:
-    from .pretrained import _card_markdown, build
+    from .pretrained import ROOT, _card_markdown, _real_card_markdown, build, build_real
 
     command = "python -m selfdeco_lite " + " ".join(sys.argv[1:]) if sys.argv[1:] else "make pretrained"
-    c = build(args.out, args.work, args.steps, args.threads, progress=not args.quiet, command=command)
+    out = args.out or ROOT
+    if args.model == "real":
+        if args.source is None:
+            print("error: --model real needs --source: the real indoor video's frames 0-279 (hololens_train)",
+                  file=sys.stderr)
+            return EXIT_ERROR
+        c = build_real(args.source, out, args.work or Path("runs/pretrained_real"), args.steps, args.threads,
+                       progress=not args.quiet, command=command)
+        print(_real_card_markdown(c))
+        return EXIT_OK
+    c = build(out, args.work or Path("runs/pretrained"), args.steps, args.threads, progress=not args.quiet,
+              command=command)
     print(_card_markdown(c))
     return EXIT_OK
 
@@ -465,7 +516,7 @@ def _add_sparsify(sub: argparse._SubParsersAction) -> None:
     from .sparsify import PATTERNS
 
     s = sub.add_parser(
-        "sparsify", help="re-make the sparse depth of sequence folders from their gt",
+        "sparsify", help=SUMMARIES["sparsify"],
         description="Copy sequence folders with gt/ to OUT (same relative layout, same rgb, gt, intrinsics and poses) "
                     "with sparse/ read off the ground truth: a virtual multi-beam LiDAR at the camera centre or "
                     "uniform samples. Each output holds SPARSIFY.json with the pattern and its parameters. "
@@ -509,24 +560,39 @@ COMMANDS = (("synth", _add_synth), ("demo", _add_demo), ("poses", _add_poses), (
 """The subcommands in ``--help`` order, each with its registration function."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``python -m selfdeco_lite`` parser with every command of :data:`COMMANDS`."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``python -m selfdeco_lite`` parser with every command of :data:`COMMANDS`.
+
+    Args:
+        command: declare only this command's arguments (``""``: none); the others are listed with their
+            one-line summary, which is all the top-level ``--help`` shows. ``None``: every command's.
+            Some commands' declarations import torch (``pretrained``, ``sparsify``: their defaults come from
+            their modules); :func:`main` declares only the command it runs.
+    """
     p = argparse.ArgumentParser(prog="python -m selfdeco_lite", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for _, add in COMMANDS:
-        add(sub)
+    for name, add in COMMANDS:
+        if command is None or name == command:
+            add(sub)
+        else:
+            sub.add_parser(name, help=SUMMARIES[name])
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the command; errors in the inputs exit with :data:`EXIT_ERROR` and a message."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    names = [name for name, _ in COMMANDS]
+    args = build_parser(argv[0] if argv and argv[0] in names else "").parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as e:  # FileNotFoundError is an OSError
+    except (ValueError, OSError) as e:  # FileNotFoundError is an OSError, so is train.CheckpointError
         print(f"error: {e}", file=sys.stderr)
         return EXIT_ERROR
+    except KeyboardInterrupt as e:  # train: a second Ctrl-C (train.TrainingAborted names the last checkpoint)
+        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -22,13 +22,20 @@ Geometry is kept exact under every transform (docs/conventions.md):
 
 Randomness: each sample's augmentation comes from ``numpy.random.default_rng((seed, epoch, index))``,
 so it is the same whatever the number of workers or the order of loading; call :meth:`set_epoch`.
+
+Damaged data: :meth:`SequenceDataset.check_frames` reads every file the samples use once (the trainer calls it
+before training), names each damaged file, and leaves out the samples whose target frame has no sparse point
+at all (a sensor drop-out: no PnP pose and nothing for a prior to fill from); a damaged file then stops the
+run before it starts, or (``skip_damaged=True``) its samples are left out too.
 """
 
 from __future__ import annotations
 
+import os
+import time
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -36,10 +43,11 @@ import numpy as np
 import torch
 
 from . import io
+from .config import FILLS
 from .geometry import crop_intrinsics, relative_pose, resize_intrinsics, resize_sparse_depth
 from .utils import image_to_tensor
 
-__all__ = ["AugmentConfig", "SequenceDataset", "flip_pose", "collate"]
+__all__ = ["AugmentConfig", "FrameCheck", "SequenceDataset", "flip_pose", "collate"]
 
 PoseReader = Callable[[io.SequenceFolder, Seq[int]], tuple[np.ndarray, np.ndarray]]
 """``(sequence, offsets) -> (T_s_t (N, S, 4, 4), valid (N, S))`` for every frame of a sequence."""
@@ -64,6 +72,40 @@ class AugmentConfig:
     saturation: float = 0.2
     hue: float = 0.05
     holdout: tuple[float, float] | None = None
+
+
+@dataclass
+class FrameCheck:
+    """What :meth:`SequenceDataset.check_frames` found, and which samples it left out.
+
+    Attributes:
+        damaged: ``{file: reason}`` for every file that cannot be read (truncated, not an image, wrong size).
+        no_points: ``<sequence>/<stem>`` of every target frame whose sparse map has no point at the dataset's size.
+        n_samples: samples before the check; ``kept``: after it; ``left_out_damaged``: left out for a damaged
+            file (``skip_damaged``), the others of ``no_points``.
+        seconds: how long the check took.
+    """
+
+    damaged: dict[str, str] = field(default_factory=dict)
+    no_points: list[str] = field(default_factory=list)
+    n_samples: int = 0
+    kept: int = 0
+    left_out_damaged: int = 0
+    seconds: float = 0.0
+
+    def damaged_line(self, limit: int = 5) -> str:
+        """The damaged files as one line: ``file (reason); ...`` (the first ``limit``, then how many more)."""
+        items = [f"{path} ({reason})" for path, reason in self.damaged.items()]
+        more = f"; and {len(items) - limit} more" if len(items) > limit else ""
+        return "; ".join(items[:limit]) + more
+
+    def no_points_line(self, what: str = "training", limit: int = 5) -> str:
+        """``N of M training frames have no sparse point ...`` as one line, or ``""`` when there is none."""
+        if not self.no_points:
+            return ""
+        more = f" and {len(self.no_points) - limit} more" if len(self.no_points) > limit else ""
+        return (f"{len(self.no_points)} of {self.n_samples} {what} frames have no sparse point and are not used as "
+                f"targets (they still serve as source frames): {', '.join(self.no_points[:limit])}{more}")
 
 
 def flip_pose(T: np.ndarray) -> np.ndarray:
@@ -144,8 +186,6 @@ class SequenceDataset(torch.utils.data.Dataset):
             raise ValueError(f"offsets: expected non-zero frame offsets such as (-1, 1), got {tuple(offsets)}")
         self.offsets = tuple(int(o) for o in offsets)
         self.size, self.crop, self.augment, self.with_gt, self.seed = size, crop, augment, with_gt, seed
-        from .baselines import FILLS
-
         if prior is not None and prior not in FILLS:
             raise ValueError(f"prior: expected None or one of {FILLS}, got {prior!r}")
         self.prior, self.prior_reach = prior, float(prior_reach)
@@ -168,7 +208,7 @@ class SequenceDataset(torch.utils.data.Dataset):
             reader = pose
         else:
             raise ValueError(f"pose: expected 'pnp', 'gt' or a callable, got {pose!r}")
-        self.sequences = [io.read_sequence(r) for r in roots]
+        self.sequences = [io.read_sequence(r, lenient=True) for r in roots]  # check_frames names damaged frames
         self.items: list[tuple[int, int]] = []
         self.poses: list[tuple[np.ndarray, np.ndarray]] = []
         for k, seq in enumerate(self.sequences):
@@ -183,6 +223,88 @@ class SequenceDataset(torch.utils.data.Dataset):
             h, w = size or self.sequences[0].image_size
             if crop[0] > h or crop[1] > w:
                 raise ValueError(f"crop (H, W) = {tuple(crop)} is larger than the image (H, W) = {(h, w)}")
+
+    def check_frames(self, skip_damaged: bool = False, keep_decoded: bool = True, progress: bool | None = None,
+                     threads: int | None = None) -> FrameCheck:
+        """Read every file the samples use once; name the damaged ones and leave out the unusable samples.
+
+        Reads (decodes) the RGB of every target and source frame, the sparse map of every target (and its gt
+        with ``with_gt``), as training will, at the dataset's ``size``. A sample is left out when its target's
+        sparse map has no point at all (a sensor drop-out: PnP has no 3-D point to estimate its poses from and
+        a prior nothing to fill from; the frame still serves as a source of its neighbours), and, with
+        ``skip_damaged``, when one of its files is damaged. Measured: 0.5 s for 280 frames of 270x180 on a
+        busy 2-core machine; with ``keep_decoded`` that is work the first epoch then does not repeat.
+
+        Args:
+            skip_damaged: leave out the samples of damaged files; ``False``: raise instead.
+            keep_decoded: keep what was read in the frame cache (``cache_mb``), so the first epoch reads nothing
+                again; ``False`` when DataLoader worker processes load the data (each has its own cache).
+            progress: a progress bar (default: on unless ``SELFDECO_PROGRESS=0``).
+            threads: decoding threads (OpenCV releases the GIL); default ``min(8, CPU count)``.
+
+        Returns:
+            A :class:`FrameCheck`; ``self.items`` keeps only the usable samples.
+
+        Raises:
+            ValueError: a damaged file (each one named, with its reason) and ``skip_damaged=False``; or no usable
+                sample left.
+        """
+        t0 = time.perf_counter()
+        report = FrameCheck(n_samples=len(self.items))
+        frames = sorted({(k, t + o) for k, t in self.items for o in (0, *self.offsets)})
+        targets = sorted(set(self.items))
+        jobs = [(k, t, "rgb") for k, t in frames] + [(k, t, "sparse") for k, t in targets]
+        jobs += [(k, t, "gt") for k, t in targets] if self.with_gt else []
+        bad: set[tuple[int, int, str]] = set()
+        empty: set[tuple[int, int]] = set()
+        for (k, t, kind), (img, error) in zip(jobs, self._read_all(jobs, progress, threads)):
+            if error is not None:
+                path = str(_image_path(self.sequences[k], t, kind))
+                report.damaged[path] = error.replace(path, "").strip(" :")
+                bad.add((k, t, kind))
+                continue
+            if keep_decoded and (kind, k, t) not in self._cache:
+                self._remember((kind, k, t), img)
+            if kind == "sparse" and not (img > 0).any():
+                empty.add((k, t))
+                report.no_points.append(f"{self.sequences[k].name}/{self.sequences[k].stems[t]}")
+        if report.damaged and not skip_damaged:
+            raise ValueError(f"{len(report.damaged)} damaged file(s) in the data under {self._data_name()}: "
+                             f"{report.damaged_line()}. Replace or remove them, or leave out their frames with "
+                             "--skip-bad-frames (TrainConfig.skip_bad_frames)")
+        usable = [(k, t) for k, t in self.items if not ({(k, t, "sparse"), (k, t, "gt")} & bad
+                                                        or any((k, t + o, "rgb") in bad for o in (0, *self.offsets)))]
+        report.left_out_damaged = len(self.items) - len(usable)
+        self.items = [item for item in usable if item not in empty]
+        report.kept, report.seconds = len(self.items), time.perf_counter() - t0
+        if not self.items:
+            raise ValueError(f"no usable sample left in {self._data_name()} after leaving out {report.n_samples} "
+                             f"with damaged files or without any sparse point")
+        return report
+
+    def _read_all(self, jobs: list[tuple[int, int, str]], progress: bool | None, threads: int | None):
+        """``(image at the dataset's size, None)`` or ``(None, what is wrong)`` for each ``(k, t, kind)``, in order,
+        decoded by a thread pool."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .utils import progress_bar
+
+        def read(job: tuple[int, int, str]) -> tuple[np.ndarray | None, str | None]:
+            k, t, kind = job
+            size = self.size or self.sequences[k].image_size
+            try:
+                return _resize(_read_image(self.sequences[k], t, kind), kind, size), None
+            except (ValueError, OSError) as e:  # FileNotFoundError (removed since the listing) is an OSError
+                return None, str(e) or type(e).__name__
+
+        workers = threads or min(8, os.cpu_count() or 1)
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            yield from progress_bar(pool.map(read, jobs), total=len(jobs), desc="check frames", unit="file",
+                                    enabled=progress)
+
+    def _data_name(self) -> str:
+        roots = sorted({str(seq.root.parent) for seq in self.sequences})
+        return roots[0] if len(roots) == 1 else f"{len(self.sequences)} sequence folders"
 
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation draw (call once per epoch)."""
@@ -214,13 +336,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         img = self._cache.get(key)
         if img is not None:
             return img
-        img = _read_image(self.sequences[k], t, kind)
-        if kind == "rgb":
-            img = _resize_rgb(img, size) if img.shape[:2] != tuple(size) else img
-        elif kind == "sparse":
-            img = resize_sparse_depth(img, size) if img.shape != tuple(size) else img
-        else:
-            img = _resize_gt(img, size) if img.shape != tuple(size) else img
+        img = _resize(_read_image(self.sequences[k], t, kind), kind, size)
         self._remember(key, img)
         return img
 
@@ -246,12 +362,30 @@ class SequenceDataset(torch.utils.data.Dataset):
         key = ("prior", k, t, geo[1], geo[2])
         maps = self._cache.get(key) if cacheable else None
         if maps is None:
-            if not (sparse_in > 0).any():
-                raise ValueError(f"{self.sequences[k].root}: frame {t} has no sparse point (after "
-                                 "resizing/cropping); a model with a prior needs at least one")
-            maps = prior_maps(sparse_in, self.prior, self.prior_reach)
+            if (sparse_in > 0).any():
+                maps = prior_maps(sparse_in, self.prior, self.prior_reach)
+            else:
+                maps = self._prior_beyond_crop(k, t, geo)
             if cacheable:
                 self._remember(key, maps)
+        return maps
+
+    def _prior_beyond_crop(self, k: int, t: int, geo) -> np.ndarray:
+        """Prior maps of a crop that holds none of the frame's points: the fill of the whole (resized) frame,
+        cropped and flipped like the image, with weight 0 everywhere -- no point in view, so the fill is only
+        an extrapolation, as outside the hull of an ordinary crop's points."""
+        from .baselines import prior_maps
+
+        size, (top, left), flip, _ = geo
+        sparse = self._resized(k, t, "sparse", size)
+        if not (sparse > 0).any():
+            raise ValueError(f"{_image_path(self.sequences[k], t, 'sparse')}: no sparse point at all; a model with "
+                             "a prior needs at least one (SequenceDataset.check_frames leaves such frames out)")
+        maps = prior_maps(sparse, self.prior, self.prior_reach)
+        if self.crop is not None:
+            maps = maps[:, top:top + self.crop[0], left:left + self.crop[1]]
+        maps = np.array(maps[:, :, ::-1] if flip else maps, dtype=np.float32, order="C")
+        maps[1] = 0.0
         return maps
 
     def __getitem__(self, index: int) -> dict:
@@ -318,15 +452,27 @@ class SequenceDataset(torch.utils.data.Dataset):
         return x[0].clamp(0, 1)
 
 
+def _image_path(seq: io.SequenceFolder, t: int, kind: str) -> Path:
+    """The file of frame ``t``'s ``kind`` image (``"rgb"``, ``"sparse"`` or ``"gt"``)."""
+    files = {"rgb": seq._rgb, "sparse": seq._sparse, "gt": seq._gt}[kind]
+    return files[seq.stems[t]]
+
+
 def _read_image(seq: io.SequenceFolder, t: int, kind: str) -> np.ndarray:
     """One image of frame ``t``: ``"rgb"`` (H, W, 3) uint8, ``"sparse"`` / ``"gt"`` (H, W) metres
     (what :meth:`io.SequenceFolder.frame` reads, one image at a time)."""
-    stem = seq.stems[t]
+    path = _image_path(seq, t, kind)
+    image = io.read_rgb(path) if kind == "rgb" else io.read_depth_png(path)
+    return seq._check_size(image, path)
+
+
+def _resize(img: np.ndarray, kind: str, size: tuple[int, int]) -> np.ndarray:
+    """A frame's ``kind`` image resized to ``size = (H, W)`` the way that kind is resized (itself if it fits)."""
+    if img.shape[:2] == tuple(size):
+        return img
     if kind == "rgb":
-        path = seq._rgb[stem]
-        return seq._check_size(io.read_rgb(path), path)
-    files = seq._sparse if kind == "sparse" else seq._gt
-    return seq._check_size(io.read_depth_png(files[stem]), files[stem])
+        return _resize_rgb(img, size)
+    return resize_sparse_depth(img, size) if kind == "sparse" else _resize_gt(img, size)
 
 
 def _pnp_reader(method: str) -> PoseReader:

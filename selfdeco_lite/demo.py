@@ -173,6 +173,8 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     t0 = time.perf_counter()
     trainer = Trainer(cfg)
     trainer.fit()
+    if trainer.interrupted:  # paused by Ctrl-C (called from Python): stop before evaluating a half-trained model
+        raise KeyboardInterrupt(f"demo training stopped at step {trainer.step} of {train_steps}")
     train_s = time.perf_counter() - t0
 
     _log(progress, "[6/7] evaluation on the held-out sequences: the trained model and the classical baselines")

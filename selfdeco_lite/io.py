@@ -12,7 +12,11 @@ The sequence folder (``docs/conventions.md`` section 2)::
       gt/000000.png         optional, same encoding, evaluation only
       poses.txt             optional, TUM "timestamp tx ty tz qx qy qz qw", camera-to-world
 
-Every writer is atomic (temporary file in the same folder, then ``os.replace``).
+Every writer is atomic (temporary file in the same folder, then ``os.replace``): a crash leaves the old file
+or the new one, never half of one, and no temporary file. Text files, caches and checkpoints are also durable
+(the file is fsynced before the rename and its folder after it, so a power cut cannot leave an empty file under
+the final name); images skip the fsync (milliseconds each, for thousands of frames that a crashed data
+preparation writes again), and a damaged one is named by the readers (and by the trainer's scan of its frames).
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ __all__ = [
     "SequenceWriter",
     "find_sequences",
     "atomic_write",
+    "fsync_path",
 ]
 
 DEPTH_SCALE = 256.0
@@ -64,11 +69,18 @@ class atomic_write:
     """Context manager yielding a temporary path next to ``path``; renamed onto ``path`` on success.
 
     The temporary name keeps ``path``'s suffix so that OpenCV and NumPy pick the right format. On an
-    exception the temporary file is removed and ``path`` is untouched.
+    exception (an ``OSError`` such as a full disk, a ``KeyboardInterrupt``) the temporary file is removed
+    and ``path`` is untouched.
+
+    Args:
+        path: the file to write.
+        durable: fsync the written file before the rename and its folder after it (default), so that after
+            a power cut ``path`` holds the old or the new content; ``False`` for many small re-creatable files.
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, durable: bool = True):
         self.path = Path(path)
+        self.durable = bool(durable)
 
     def __enter__(self) -> Path:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -78,14 +90,38 @@ class atomic_write:
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            os.replace(self.tmp, self.path)
-        else:
+        if exc_type is not None:
             self.tmp.unlink(missing_ok=True)
+            return
+        try:
+            if self.durable:
+                fsync_path(self.tmp)
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.tmp.unlink(missing_ok=True)
+            raise
+        if self.durable:
+            fsync_path(self.path.parent)
+
+
+def fsync_path(path: str | os.PathLike) -> None:
+    """Flush a file's or a folder's data and metadata to the disk (``os.fsync``).
+
+    A folder is fsynced to make a rename inside it durable; where folders cannot be opened (Windows)
+    that part is skipped.
+    """
+    path = Path(path)
+    if path.is_dir() and os.name == "nt":
+        return
+    fd = os.open(path, os.O_RDWR if os.name == "nt" else os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _imwrite(path: Path, image: np.ndarray) -> None:
-    with atomic_write(path) as tmp:
+    with atomic_write(path, durable=False) as tmp:
         if not cv2.imwrite(str(tmp), image):
             raise OSError(f"could not write image {path}")
 
@@ -151,6 +187,8 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"could not read image (corrupt or not an image): {path}")
+    if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_has_end(path):
+        raise ValueError(f"truncated JPEG (no end-of-image marker; OpenCV fills the missing part with grey): {path}")
     if img.dtype != np.uint8:
         raise ValueError(f"{path}: expected an 8-bit colour image, got dtype {img.dtype}")
     if img.ndim == 2:
@@ -160,6 +198,20 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
     else:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img
+
+
+def _jpeg_has_end(path: Path, window: int = 65536) -> bool:
+    """Whether a JPEG file holds its end-of-image marker ``FF D9`` in its last part (a truncated one does not).
+
+    Searches the last ``window`` bytes, at most the second half of the file (an embedded thumbnail ends near the
+    start), so that data a camera appends after the image does not count as truncation. Inside the compressed
+    data ``FF`` is always followed by ``00`` or a restart marker, so ``FF D9`` there is the real end.
+    """
+    size = path.stat().st_size
+    n = min(window, size - size // 2)
+    with open(path, "rb") as f:
+        f.seek(size - n)
+        return b"\xff\xd9" in f.read(n)
 
 
 def write_rgb(path: str | os.PathLike, rgb: np.ndarray) -> None:
@@ -308,8 +360,9 @@ class SequenceFolder:
         has_gt: whether ``gt/`` exists.
     """
 
-    def __init__(self, root: str | os.PathLike):
+    def __init__(self, root: str | os.PathLike, lenient: bool = False):
         self.root = Path(root)
+        self._lenient = bool(lenient)
         if not self.root.is_dir():
             raise FileNotFoundError(f"sequence folder not found: {self.root}")
         for sub in ("rgb", "sparse"):
@@ -330,8 +383,7 @@ class SequenceFolder:
                 raise ValueError(f"{self.root}: stems differ between rgb/ and gt/: "
                                  + _stem_mismatch("rgb", self._rgb, "gt", self._gt))
         self.stems = sorted(self._rgb)
-        first = read_rgb(self._rgb[self.stems[0]])
-        self.image_size: tuple[int, int] = first.shape[:2]
+        self.image_size: tuple[int, int] = self._first_image_size()
         self.K = read_intrinsics(self.root / "intrinsics.txt", image_size=self.image_size)
         self.poses = self.timestamps = None
         if (self.root / "poses.txt").is_file():
@@ -339,6 +391,17 @@ class SequenceFolder:
             if len(self.poses) != len(self.stems):
                 raise ValueError(f"{self.root}/poses.txt has {len(self.poses)} poses but the sequence has "
                                  f"{len(self.stems)} frames")
+
+    def _first_image_size(self) -> tuple[int, int]:
+        """``(H, W)`` of the first RGB frame; ``lenient``: of the first readable one (a damaged first frame is then
+        named when it is read, e.g. by the trainer's scan); if none can be read, the first one's error."""
+        first_error: ValueError | None = None
+        for stem in self.stems if self._lenient else self.stems[:1]:
+            try:
+                return read_rgb(self._rgb[stem]).shape[:2]
+            except ValueError as e:
+                first_error = first_error or e
+        raise first_error
 
     @property
     def has_gt(self) -> bool:
@@ -384,9 +447,13 @@ class SequenceFolder:
         return self.poses[i]
 
 
-def read_sequence(path: str | os.PathLike) -> SequenceFolder:
-    """Open a sequence folder, checking layout, stems, intrinsics, image size and pose count."""
-    return SequenceFolder(path)
+def read_sequence(path: str | os.PathLike, lenient: bool = False) -> SequenceFolder:
+    """Open a sequence folder, checking layout, stems, intrinsics, image size and pose count.
+
+    ``lenient``: a damaged first RGB frame does not stop the folder from opening (the image size comes from the
+    first readable frame; the damaged one raises when it is read); by default it is an error here.
+    """
+    return SequenceFolder(path, lenient=lenient)
 
 
 class SequenceWriter:

@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .config import DEFAULT_MAX_KEYPOINTS, DEFAULT_METHOD, METHODS  # defined in config (torch-free, for the CLI)
 from .utils import IMAGENET_MEAN, IMAGENET_STD, image_to_tensor
 from .utils import sha256_file as sha256_file  # re-exported: pretrained.py imports it from here
 
@@ -68,9 +69,6 @@ __all__ = [
     "check_image",
 ]
 
-METHODS = ("xfeat", "sift", "orb", "r2d2")
-DEFAULT_METHOD = "xfeat"
-DEFAULT_MAX_KEYPOINTS = 1024
 DEFAULT_RATIO = 0.8
 """Lowe's ratio: keep a match when ``d1 < ratio * d2`` (nearest over second-nearest distance).
 0.8 is Lowe's (2004) value, which rejects about 90 % of false and 5 % of true SIFT matches."""

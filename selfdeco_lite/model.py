@@ -47,6 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .config import FILLS, RESNET_BLOCKS, VARIANTS  # defined in config (torch-free, for the CLI)
 from .geometry import check_shape
 from .pac import PacConv2d
 from .sparse_conv import SparseConv2d, SparseConvBlock, SparseSequential
@@ -58,8 +59,6 @@ __all__ = [
     "count_macs",
 ]
 
-VARIANTS = ("1e-1d", "2e-1d", "2es-1d", "2es-1dp")
-RESNET_BLOCKS = {"resnet18": (2, 2, 2, 2), "resnet34": (3, 4, 6, 3)}
 PAD_MULTIPLE = 32
 
 
@@ -447,8 +446,6 @@ class SelfDeco(nn.Module):
                  prior: str | None = None, prior_bound: float = 1.0, outside_bound: float | None = None,
                  pac_in_encoder: bool = True, prior_reach: float = 0.15) -> None:
         super().__init__()
-        from .baselines import FILLS
-
         if variant not in VARIANTS:
             raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         if not 0 < min_depth < max_depth:

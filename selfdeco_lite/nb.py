@@ -137,5 +137,9 @@ def live_run(root: str | Path | None = None, name: str = "live", **overrides) ->
     import shutil
 
     shutil.rmtree(cfg.out, ignore_errors=True)
-    Trainer(cfg).fit()
+    trainer = Trainer(cfg)
+    trainer.fit()
+    if trainer.interrupted:  # a kernel interrupt paused it: never hand a half-trained model to the next cell
+        raise KeyboardInterrupt(f"the {name} run stopped at step {trainer.step} of {cfg.steps}; run the cell again "
+                                "to train it")
     return ckpt

@@ -62,13 +62,27 @@ def _pair_key(stem: str, offset: int) -> str:
     return f"{stem}:{offset:+d}"
 
 
+_CACHE_KEYS = ("format", "version", "method", "options", "fingerprint", "stems", "offsets", "pairs")
+
+
+def _rebuild_command(path: Path) -> str:
+    """The command that recomputes the cache file ``path`` (``<seq>/poses_pnp_<method>.json``)."""
+    method = path.stem.removeprefix("poses_pnp_")
+    return f"`python -m selfdeco_lite poses {path.parent} --method {method} --overwrite`"
+
+
 def _load_cache_json(path: Path) -> dict:
+    """The cache file's content; ``ValueError`` naming the file and the command that rebuilds it if it is damaged."""
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: unreadable pose cache ({e}); delete it or pass overwrite=True") from None
-    if data.get("format") != CACHE_FORMAT or data.get("version") != CACHE_VERSION:
-        raise ValueError(f"{path}: not a version-{CACHE_VERSION} {CACHE_FORMAT} file")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: damaged pose cache ({e}); rebuild it with {_rebuild_command(path)}") from None
+    if not isinstance(data, dict) or data.get("format") != CACHE_FORMAT or data.get("version") != CACHE_VERSION:
+        raise ValueError(f"{path}: not a version-{CACHE_VERSION} {CACHE_FORMAT} file; rebuild it with "
+                         f"{_rebuild_command(path)}")
+    missing = [k for k in _CACHE_KEYS if k not in data]
+    if missing:
+        raise ValueError(f"{path}: damaged pose cache (no {missing}); rebuild it with {_rebuild_command(path)}")
     return data
 
 

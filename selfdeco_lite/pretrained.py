@@ -1,4 +1,14 @@
-"""A small converged model, trained longer than a notebook can, by the project's own command.
+"""Two small converged models, trained longer than a notebook can, by the project's own commands.
+
+* ``"synthetic"`` (:data:`WEIGHTS`): the CPU recipe on the project's synthetic rooms (``make pretrained``).
+* ``"real"`` (:data:`REAL_WEIGHTS`): the CPU recipe on frames 0-209 of the real indoor HoloLens video, re-sampled
+  with a virtual 16-beam LiDAR (``make pretrained-real``, :func:`build_real`; needs the video's frames 0-279,
+  which are not shipped: ``--source``). Its card scores it on frames the training never saw: the 36 shipped
+  frames (244-279, :mod:`selfdeco_lite.sample_data`) with the LiDAR pattern and with their 500 uniform points,
+  and, where the source is at hand, on all validation frames 210-279 -- per region (all, far from the points,
+  beyond the sensor), next to the nearest, linear and IP-Basic fills.
+
+The synthetic model:
 
 ``make pretrained`` (``python -m selfdeco_lite pretrained``) synthesises training and evaluation rooms
 with fixed seeds (:data:`RECIPE`), caches XFeat + PnP-RANSAC poses on the training rooms, trains the CPU
@@ -10,6 +20,7 @@ checks the checksum and that the shipped weights reproduce the recorded metrics.
 
     >>> from selfdeco_lite import pretrained                       # doctest: +SKIP
     >>> predictor = pretrained.load()                              # a ModelPredictor
+    >>> real = pretrained.load("real")                             # the real-frames model
     >>> depth = predictor(rgb, sparse)                             # (H, W) metres
 """
 
@@ -25,8 +36,9 @@ import torch
 from . import io, synthetic
 from .utils import markdown_table, sha256_file
 
-__all__ = ["RECIPE", "WEIGHTS", "CARD", "path", "card", "load", "verify", "evaluation_rooms", "evaluate_rooms",
-           "export", "build"]
+__all__ = ["RECIPE", "WEIGHTS", "CARD", "REAL_RECIPE", "REAL_WEIGHTS", "REAL_CARD", "MODELS", "path", "card", "load",
+           "verify", "evaluation_rooms", "evaluate_rooms", "real_evaluation_sets", "evaluate_real", "export", "build",
+           "build_real"]
 
 ROOT = Path(__file__).resolve().parent / "weights"
 WEIGHTS = ROOT / "synthetic_rooms.pt"
@@ -44,39 +56,70 @@ RECIPE: dict = {
     "overrides": {"lr_halve_every": 1000},
     "far_radius": 5.0,
 }
-"""Everything that defines the shipped model: image size, data seeds, steps, overrides of the CPU recipe."""
+"""Everything that defines the shipped synthetic model: image size, data seeds, steps, overrides of the CPU recipe."""
+
+REAL_WEIGHTS = ROOT / "real_indoor.pt"
+"""The shipped float16 real-frames checkpoint."""
+REAL_CARD = ROOT / "real_indoor.json"
+"""Its machine-readable card (``MODEL_CARD_real.md`` beside it is the readable one)."""
+
+REAL_RECIPE: dict = {
+    "source": "hololens_train: frames 0-279 of DeepVideoMVS's HoloLens sequence 000 at 270x180 (MIT)",
+    "train_frames": [0, 210], "val_frames": [210, 280],  # [start, stop) of the source's frames
+    "lidar": {"beams": 16, "elevation": [-31.0, -1.0], "column_step": 2},  # sparsify --pattern lidar
+    "steps": 1062, "seed": 0, "overrides": {}, "far_radius": 5.0,
+}
+"""Everything that defines the shipped real model: the split, the LiDAR pattern, steps, seed, CPU-recipe overrides.
+1062 steps are what ``benchmarks/real_bench.py --pattern lidar --budget 1500`` reached for seed 0 on a 2-core
+machine; a step count (not a time) keeps the build reproducible."""
+
+MODELS: dict[str, tuple[str, str, str, str]] = {
+    "synthetic": ("WEIGHTS", "CARD", "MODEL_CARD.md", "make pretrained"),
+    "real": ("REAL_WEIGHTS", "REAL_CARD", "MODEL_CARD_real.md", "make pretrained-real"),
+}
+"""Model name -> (weights attribute, card attribute, readable card file, the command that rebuilds it)."""
 
 
-def path() -> Path:
-    """Path of the shipped float16 checkpoint; ``FileNotFoundError`` if it is missing."""
-    if not WEIGHTS.is_file():
-        raise FileNotFoundError(f"{WEIGHTS}: the pretrained synthetic-rooms model is missing; build it with "
-                                "`make pretrained` (python -m selfdeco_lite pretrained)")
-    return WEIGHTS
+def _files(name: str) -> tuple[Path, Path, Path, str]:
+    if name not in MODELS:
+        raise ValueError(f"name: the shipped models are {sorted(MODELS)}, got {name!r}")
+    w, c, md, cmd = MODELS[name]
+    return globals()[w], globals()[c], ROOT / md, cmd
 
 
-def card() -> dict:
-    """The model card (``synthetic_rooms.json``) as a dict."""
-    if not CARD.is_file():
-        raise FileNotFoundError(f"{CARD}: no model card; build the model with `make pretrained`")
-    return json.loads(CARD.read_text())
+def path(name: str = "synthetic") -> Path:
+    """Path of a shipped float16 checkpoint; ``FileNotFoundError`` if it is missing."""
+    weights, _, _, cmd = _files(name)
+    if not weights.is_file():
+        raise FileNotFoundError(f"{weights}: the pretrained {name} model is missing; build it with `{cmd}`")
+    return weights
 
 
-def verify() -> str:
-    """Check the shipped weights against the card's sha256; returns the digest, ``ValueError`` if it differs."""
-    digest, expected = sha256_file(path()), card()["sha256"]
+def card(name: str = "synthetic") -> dict:
+    """A shipped model's card (``synthetic_rooms.json`` / ``real_indoor.json``) as a dict."""
+    _, card_path, _, cmd = _files(name)
+    if not card_path.is_file():
+        raise FileNotFoundError(f"{card_path}: no model card; build the model with `{cmd}`")
+    return json.loads(card_path.read_text())
+
+
+def verify(name: str = "synthetic") -> str:
+    """Check shipped weights against their card's sha256; returns the digest, ``ValueError`` if it differs."""
+    weights, _, _, cmd = _files(name)
+    digest, expected = sha256_file(path(name)), card(name)["sha256"]
     if digest != expected:
-        raise ValueError(f"{WEIGHTS}: sha256 {digest} differs from the model card's {expected} (a modified or "
-                         "truncated file; rebuild with `make pretrained` or restore it from the repository)")
+        raise ValueError(f"{weights}: sha256 {digest} differs from the model card's {expected} (a modified or "
+                         f"truncated file; rebuild with `{cmd}` or restore it from the repository)")
     return digest
 
 
-def load(device: str | torch.device = "cpu"):
-    """The shipped model as a :class:`selfdeco_lite.predict.ModelPredictor` (checksum verified first)."""
+def load(name: str = "synthetic", device: str | torch.device = "cpu"):
+    """A shipped model (``"synthetic"`` or ``"real"``) as a :class:`selfdeco_lite.predict.ModelPredictor`,
+    its checksum verified first."""
     from .predict import ModelPredictor
 
-    verify()
-    return ModelPredictor(WEIGHTS, device)
+    verify(name)
+    return ModelPredictor(path(name), device)
 
 
 def evaluation_rooms(root: str | Path) -> list[Path]:
@@ -193,6 +236,7 @@ def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), st
     t0 = time.perf_counter()
     trainer = Trainer(cfg, resume=(work / "run" / "checkpoint.pt").is_file())
     trainer.fit()
+    _stop_if_interrupted(trainer)
     train_s = time.perf_counter() - t0 + _previous_seconds(work)
     (work / "train_seconds.txt").write_text(f"{train_s:.1f}\n")
     weights = export(work / "run" / "checkpoint.pt", out / WEIGHTS.name)
@@ -210,7 +254,182 @@ def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), st
     return c
 
 
+def _stop_if_interrupted(trainer) -> None:
+    """A paused build (Ctrl-C: the trainer wrote its checkpoint) stops before exporting a half-trained model."""
+    if getattr(trainer, "interrupted", None):
+        raise KeyboardInterrupt(f"build stopped at step {trainer.step}; its checkpoint {trainer.checkpoint_path} is "
+                                "written, and running the same command again resumes it")
+
+
 def _previous_seconds(work: Path) -> float:
     """Training seconds of an interrupted build (resumed runs add up)."""
     f = work / "train_seconds.txt"
     return float(f.read_text()) if f.is_file() else 0.0
+
+
+# ----------------------------------------------------------------------------- the real-frames model
+
+REAL_FILLS = {"nearest fill": "nn", "linear fill": "linear", "IP-Basic": "ipbasic"}
+"""The classical fills every real evaluation set scores next to the model (``evaluate.make_predictor``)."""
+
+
+def _lidar_kw() -> dict:
+    lidar = REAL_RECIPE["lidar"]
+    return {"beams": lidar["beams"], "elevation": tuple(lidar["elevation"]), "column_step": lidar["column_step"]}
+
+
+def real_evaluation_sets(work: str | Path, source: str | Path | None = None) -> dict[str, Path]:
+    """The real model's evaluation folders (deterministic; written under ``work/eval`` once):
+
+    * ``shipped frames, LiDAR``: the 36 shipped frames (244-279) re-sampled with :data:`REAL_RECIPE`'s LiDAR;
+    * ``shipped frames, 500 uniform``: the same frames with their own 500 uniform points;
+    * with ``source`` (the video's frames 0-279): ``validation frames, LiDAR`` and ``validation frames, 500
+      uniform`` -- frames 210-279 the same two ways.
+    """
+    from . import sample_data, sparsify
+
+    work = Path(work) / "eval"
+    sets = {"shipped frames, LiDAR": work / "shipped_lidar",
+            "shipped frames, 500 uniform": Path(sample_data.real_indoor())}
+    if not sets["shipped frames, LiDAR"].is_dir():
+        sparsify.sparsify_sequence(sample_data.real_indoor(), sets["shipped frames, LiDAR"], "lidar",
+                                   progress=False, **_lidar_kw())
+    if source is not None:
+        lo, hi = REAL_RECIPE["val_frames"]
+        for key, pattern in (("validation frames, LiDAR", "lidar"), ("validation frames, 500 uniform", "given")):
+            folder = work / ("val_lidar" if pattern == "lidar" else "val_uniform")
+            if not folder.is_dir():
+                _split(source, folder, range(lo, hi), pattern)
+            sets[key] = folder
+    return sets
+
+
+def _split(source: str | Path, out: Path, frames: range, pattern: str) -> Path:
+    """Frames ``frames`` of ``source`` into ``out``: LiDAR-resampled (``"lidar"``) or with their own sparse maps."""
+    from . import sparsify
+
+    seq = io.read_sequence(source)
+    if frames.stop > len(seq):
+        raise ValueError(f"source: {source} has {len(seq)} frames; the real recipe needs frames 0-{frames.stop - 1} "
+                         "(hololens_train)")
+    if pattern == "lidar":
+        return sparsify.sparsify_sequence(source, out, "lidar", frames=frames, progress=False, **_lidar_kw())
+    return _copy_frames(source, out, frames)
+
+
+def _copy_frames(source: str | Path, out: Path, frames: range) -> Path:
+    """A sequence folder of ``frames`` of ``source`` as they are (rgb, sparse, gt, intrinsics, poses)."""
+    import shutil
+
+    source, tmp = Path(source), out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    stems = io.read_sequence(source).stems
+    for sub in ("rgb", "sparse", "gt"):
+        (tmp / sub).mkdir(parents=True)
+        for i in frames:
+            src = next((source / sub).glob(f"{stems[i]}.*"))
+            shutil.copy2(src, tmp / sub / src.name)
+    shutil.copy2(source / "intrinsics.txt", tmp / "intrinsics.txt")
+    if (source / "poses.txt").is_file():
+        lines = (source / "poses.txt").read_text().splitlines()
+        (tmp / "poses.txt").write_text("\n".join(lines[i] for i in frames) + "\n")
+    tmp.rename(out)
+    return out
+
+
+def evaluate_real(predictors: dict, sets: dict[str, Path], far_radius: float = REAL_RECIPE["far_radius"]) -> dict:
+    """``{set: {method: region metrics}}``: each predictor and each fill of :data:`REAL_FILLS` on every set."""
+    from .evaluate import evaluate_regions, make_predictor
+
+    fills = {name: make_predictor(baseline=b, max_depth=10.0) for name, b in REAL_FILLS.items()}
+    return {key: evaluate_regions({**predictors, **fills}, folder, far_radius) for key, folder in sets.items()}
+
+
+def _real_card_markdown(c: dict) -> str:
+    r = c["recipe"]
+    lines = [
+        "# Model card: `real_indoor.pt`", "",
+        "A SelfDeco network (CPU recipe: quarter-width ResNet-18 RGB encoder, sparse-conv depth encoder with PACs,",
+        "linear-fill prior) trained **self-supervised** (photometric + sparse-depth + smoothness losses, XFeat +",
+        f"PnP-RANSAC poses, no ground truth) on frames {r['train_frames'][0]}-{r['train_frames'][1] - 1} of a real "
+        "indoor HoloLens video, their sparse input",
+        f"re-sampled from the sensor depth by a virtual {r['lidar']['beams']}-beam LiDAR at the camera (beams "
+        f"{-r['lidar']['elevation'][1]:g}-{-r['lidar']['elevation'][0]:g} degrees below the optical axis, every "
+        f"{r['lidar']['column_step']} columns; nothing above the axis).", "",
+        f"- Built by: `{c['command']}` (commit `{c['commit']}`), {c['train_seconds'] / 60:.1f} minutes of training "
+        f"for {c['steps']} steps at 270x180, batch {c['config']['batch_size']}, seed {r['seed']}."
+        + (f" {c['note']}" if c.get("note") else ""),
+        f"- Training data: {r['source']}, frames {r['train_frames'][0]}-{r['train_frames'][1] - 1}; PnP poses: "
+        f"{c['poses_ok']} of {c['poses_total']} pairs ok.",
+        f"- Evaluation data (never trained on): frames {r['val_frames'][0]}-{r['val_frames'][1] - 1}; the 36 "
+        "shipped frames (244-279) are among them.",
+        f"- Weights: float16, {c['bytes'] / 1e6:.2f} MB, sha256 `{c['sha256']}`.", "",
+        "## Metrics (metres, mean over images)", "",
+        "Regions: `all` every gt pixel, `far` more than 5 px from every sparse point, `beyond` above the top sparse",
+        "point of its column (the paper's ceiling case). The ratio divides by the best fill of that region.", ""]
+    for key, metrics in c["metrics"].items():
+        best = {k: min(v[k] for name, v in metrics.items() if name in REAL_FILLS)
+                for k in ("rmse", "rmse_far", "rmse_beyond")}
+        rows = [{"method": name, **{k: f"{v[k]:.3f}" for k in ("rmse", "rmse_far", "rmse_beyond", "mae_beyond")},
+                 **{f"{k} / best fill": f"{v[k] / best[k]:.3f}" for k in ("rmse", "rmse_beyond")}}
+                for name, v in metrics.items()]
+        lines += [f"### {key}", "", markdown_table(rows), ""]
+    lines += ["Reproduce: `make pretrained-real` (rewrites this card and the weights; needs the video's frames 0-279,",
+              "`--source`); `tests/test_pretrained.py` checks the checksum and that the shipped weights reproduce",
+              "the metrics on the shipped frames.", ""]
+    return "\n".join(lines)
+
+
+def build_real(source: str | Path, out: str | Path = ROOT, work: str | Path = Path("runs/pretrained_real"),
+               steps: int | None = None, threads: int | None = None, progress: bool = True,
+               command: str = "make pretrained-real", checkpoint: str | Path | None = None,
+               note: str | None = None) -> dict:
+    """Split + LiDAR-resample the real video -> PnP poses -> train -> export float16 -> evaluate -> model card.
+
+    Args:
+        source: the video's sequence folder with frames 0-279 (``hololens_train``; gt needed).
+        checkpoint: export this trainer checkpoint instead of training (it must have been trained with
+            :data:`REAL_RECIPE` on the same frames; its step count goes into the card), e.g. a
+            ``benchmarks/real_bench.py`` run; ``command`` and ``note`` then say how it was trained.
+    """
+    from .pose_cache import precompute_poses, read_pose_cache
+    from .predict import ModelPredictor
+    from .train import Trainer, load_checkpoint, load_config
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    out, work, r = Path(out), Path(work), REAL_RECIPE
+    train_dir = work / "data" / "train"
+    if not train_dir.is_dir():
+        _split(source, train_dir, range(*r["train_frames"]), "lidar")
+    precompute_poses(train_dir, progress=progress)
+    cache = read_pose_cache(train_dir)
+    poses_ok, poses_total = int(cache.valid.sum()), int(cache.valid.sum() + len(cache.reasons))
+    if checkpoint is None:
+        cfg = load_config(None, recipe="cpu", data=str(train_dir), out=str(work / "run"), steps=steps or r["steps"],
+                          pose="pnp", seed=r["seed"], progress=progress, checkpoint_every=200, **r["overrides"])
+        t0 = time.perf_counter()
+        trainer = Trainer(cfg, resume=(work / "run" / "checkpoint.pt").is_file())
+        trainer.fit()
+        _stop_if_interrupted(trainer)
+        train_s = time.perf_counter() - t0 + _previous_seconds(work)
+        (work / "train_seconds.txt").write_text(f"{train_s:.1f}\n")
+        checkpoint, n_steps = work / "run" / "checkpoint.pt", trainer.step
+        config = json.loads((work / "run" / "config.json").read_text())
+    else:
+        ckpt = load_checkpoint(checkpoint)
+        n_steps, config = int(ckpt["step"]), json.loads(ckpt["config"])
+        train_s = float(config.get("time_limit") or "nan")  # a time-limited run trained for its limit
+    weights = export(checkpoint, out / REAL_WEIGHTS.name)
+    sets = real_evaluation_sets(work, source)
+    metrics = evaluate_real({"pretrained (float16)": ModelPredictor(weights)}, sets)
+    c = {"recipe": r, "steps": n_steps, "command": command, "commit": _git_commit(),
+         "train_seconds": round(train_s, 1), "config": config, "poses_ok": poses_ok, "poses_total": poses_total,
+         "sha256": sha256_file(weights), "bytes": weights.stat().st_size, "metrics": metrics,
+         **({"note": note} if note else {})}
+    with io.atomic_write(out / REAL_CARD.name) as tmp:
+        tmp.write_text(json.dumps(c, indent=1) + "\n")
+    with io.atomic_write(out / "MODEL_CARD_real.md") as tmp:
+        tmp.write_text(_real_card_markdown(c))
+    return c
+

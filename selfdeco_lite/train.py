@@ -18,6 +18,13 @@ function of ``(seed, epoch)`` and the augmentation of ``(seed, epoch, index)``, 
 N steps gives the same weights as 2N steps. A non-finite loss stops training with
 :class:`NonFiniteLossError` and leaves the last good checkpoint untouched.
 
+Faults lose nothing: the checkpoint before the newest is kept as ``RUN/checkpoint.prev.pt`` and ``resume``
+falls back to it (one warning line) when ``checkpoint.pt`` cannot be read; a full disk is a one-line
+:class:`CheckpointError` (MB needed and free, the last good checkpoint); Ctrl-C or SIGTERM pauses the run
+after its current step with a checkpoint (:meth:`Trainer.fit`); damaged frames are named before training
+starts and frames without any sparse point are left out as targets (:meth:`Trainer` and
+:meth:`selfdeco_lite.data.SequenceDataset.check_frames`).
+
 Multi-GPU / multi-process: run the same command under ``torchrun --nproc_per_node=K``; the trainer
 joins the process group (nccl on CUDA, gloo on CPU), wraps the model in DistributedDataParallel,
 splits each epoch's shuffled order between ranks, and logs / checkpoints on rank 0 only.
@@ -29,13 +36,19 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import errno
 import json
 import math
 import os
 import random
+import shutil
+import signal
+import sys
+import threading
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
@@ -43,218 +56,26 @@ import torch
 import torch.distributed as dist
 
 from . import io
-from .data import AugmentConfig, SequenceDataset, collate
-from .model import RESNET_BLOCKS, VARIANTS
+from .config import _TUPLE_KEYS as _TUPLE_KEYS  # predict.py reads it from here
+from .config import (  # defined in config (torch-free, for the CLI); train.TrainConfig etc. are the same objects
+    CONFIG_VERSION,
+    CPU_RECIPE,
+    RECIPES,
+    TrainConfig,
+    check_config_version,
+    load_config,
+    resolve_recipe,
+)
+from .data import AugmentConfig, FrameCheck, SequenceDataset, _read_image, collate
 from .utils import progress_enabled
 
-__all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "DistEnv", "Trainer", "NonFiniteLossError",
-           "EpochSampler", "load_config", "train", "load_checkpoint", "build_model"]
+__all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "CONFIG_VERSION", "check_config_version",
+           "load_config", "DistEnv", "Trainer", "NonFiniteLossError", "CheckpointError", "TrainingAborted",
+           "EpochSampler", "train", "load_checkpoint", "previous_checkpoint_path", "build_model"]
 
 
 class NonFiniteLossError(RuntimeError):
     """The loss became NaN or inf; the last good checkpoint is left as it was."""
-
-
-def _f(default, help: str, **meta):
-    """A :class:`TrainConfig` field with its command-line help (the CLI flags are generated from these)."""
-    return field(default=default, metadata={"help": help, **meta})
-
-
-@dataclass
-class TrainConfig:
-    """Everything that defines a training run (saved as ``RUN/config.json``).
-
-    The defaults are the paper's recipe; :data:`RECIPES` holds the others. ``python -m selfdeco_lite
-    train`` generates one flag per field (``--field-name``) with its help and default from here.
-    """
-
-    data: str = _f("", "folder of sequence folders to train on")
-    out: str = _f("runs/train", "run folder: checkpoint.pt, config.json, log.csv, curves.png")
-    recipe: str = _f("paper", "the recipe whose values fill every field not set explicitly: paper (the paper's, "
-                     "for GPUs), cpu (minutes on a laptop CPU, beyond the paper), auto (paper on CUDA, cpu otherwise)",
-                     choices=("auto", "paper", "cpu"))
-    val_data: str | None = _f(None, "sequence folders with gt/ for validation metrics (each epoch or --val-every)")
-    mode: str = _f("self", "objective: self (SelfDeco), ma2019 (plain L1 photometric), supervised (L1 to gt/)",
-                   choices=("self", "ma2019", "supervised"))
-    variant: str = _f("2es-1dp", "network variant (paper Fig. 6)", choices=VARIANTS)
-    encoder: str = _f("resnet34", "RGB encoder", choices=tuple(RESNET_BLOCKS))
-    width: float = _f(1.0, "channel width multiplier of the whole network, e.g. 0.25 on a CPU")
-    min_depth: float = _f(0.1, "network output range, metres")
-    max_depth: float = _f(10.0, "network output range, metres (about 10 indoors, 90 for KITTI)")
-    init_depth: float | None = _f(None, "start the sigmoid output at this depth, metres (beyond the paper; none: "
-                                  "the sigmoid midpoint); with a prior: its free output, outside the fill's hull")
-    full_res: bool = _f(True, "the decoder's full-resolution skip (Ma et al. 2019)")
-    pac_in_encoder: bool = _f(True, "2es-1dp: PACs inside the depth encoder (the paper), else on the decoder's "
-                              "skips only")
-    prior: str | None = _f(None, "beyond the paper: correct a classical fill of the sparse input (linear, nearest) "
-                           "instead of predicting depth from scratch; none: the paper's network",
-                           choices=("linear", "nearest"))
-    prior_bound: float = _f(1.0, "with a prior: the largest log-factor of the correction (exp(b) times the fill)")
-    prior_reach: float = _f(0.15, "with a prior: outside the hull of the points the fill is trusted up to this "
-                            "fraction of the image diagonal from the nearest point, fading linearly")
-    outside_bound: float | None = _f(None, "with a prior, outside the hull of the points: none = predict depth freely "
-                                     "(from init_depth), a number = also a correction of the fill, up to exp(this)")
-    imagenet_weights: str | None = _f(None, "torchvision-format ResNet state dict to initialise the RGB encoder")
-    size: tuple[int, int] | None = _f(None, "training size, WxH on the command line, (H, W) in Python and config "
-                                      "files (none: the stored size)", kind="size")
-    crop: tuple[int, int] | None = _f(None, "crop after resizing, WxH on the command line, (H, W) in Python: random "
-                                      "when augmenting, centred otherwise (none: no crop)", kind="size")
-    offsets: tuple[int, ...] = _f((-1, 1), "source frame offsets")
-    pose: str = _f("pnp", "relative poses: the cached PnP poses (python -m selfdeco_lite poses DATA) or poses.txt",
-                   choices=("pnp", "gt"))
-    pnp_method: str = _f("xfeat", "keypoint method of the PnP pose cache", aliases=("--method",))
-    augment: bool = _f(True, "flips, crops (with --crop), colour jitter and point hold-out (with --holdout)")
-    holdout: tuple[float, float] | None = _f(None, "beyond the paper: hide a random fraction in [LO, HI] of the "
-                                             "sparse points from the input; the depth loss still sees them (none: off)")
-    batch_size: int = _f(16, "batch size per process")
-    steps: int | None = _f(None, "total optimiser steps (overrides --epochs)", group="length")
-    epochs: int = _f(30, "total epochs", group="length")
-    lr: float = _f(1e-4, "initial learning rate (Adam)")
-    lr_halve_every: int = _f(10, "halve the learning rate every N epochs (or steps, see --lr-schedule-unit)")
-    lr_schedule_unit: str = _f("epoch", "unit of --lr-halve-every", choices=("epoch", "step"), aliases=("--lr-unit",))
-    betas: tuple[float, float] = _f((0.9, 0.999), "Adam betas")
-    lambda_d: float = _f(1e-3, "sparse-depth weight")
-    lambda_s: float = _f(0.1, "smoothness weight")
-    alpha: float = _f(0.85, "SSIM weight of the photometric error")
-    lambda_p: float = _f(1.0, "photometric weight (0: the ablation without the photometric term)")
-    photo_full_res: bool = _f(True, "the photometric error of every scale at the full image size (the paper, "
-                              "Monodepth2); --no-photo-full-res: each coarse scale's at its own size (Monodepth v1, "
-                              "beyond the paper: a third of the photometric work)")
-    automask_tol: float = _f(2e-4, "auto-mask tolerance: a warped error must beat the identity error by this much "
-                             "(measured: losses.AUTOMASK_TOL)")
-    depth_reduction: str = _f("sum", "sparse-depth term: sum over measured pixels (paper) or their mean",
-                              choices=("sum", "mean"))
-    seed: int = _f(0, "seed of the initialisation, data order and augmentation")
-    num_workers: int = _f(0, "DataLoader worker processes", aliases=("--workers",))
-    cache_mb: float = _f(1024.0, "memory (MiB) for keeping decoded frames and prior fills between epochs; items are "
-                         "the same with or without it (0: off)")
-    threads: int | None = _f(None, "CPU threads of torch's operations (none: torch's default, one per core); on a "
-                             "machine whose cores other processes keep busy, 1 can be many times faster")
-    device: str = _f("auto", "auto, cpu, cuda or cuda:N")
-    log_every: int = _f(10, "steps between log rows")
-    checkpoint_every: int = _f(100, "steps between checkpoints (one is also written at the end)")
-    val_every: int = _f(0, "steps between validations; 0: once per epoch")
-    time_limit: float | None = _f(None, "seconds of training after which to stop and checkpoint (none: no limit)")
-    progress: bool = _f(True, "progress bar", aliases=("--quiet",))
-    config_version: int = _f(2, "the conventions this config follows (2: sizes are (H, W)); not a flag", cli=False)
-
-    def validate(self) -> None:
-        from .baselines import FILLS
-
-        if self.recipe not in ("paper", "cpu"):
-            raise ValueError(f"recipe: expected paper or cpu after resolving auto, got {self.recipe!r}")
-        if self.mode not in ("self", "ma2019", "supervised"):
-            raise ValueError(f"mode: expected self, ma2019 or supervised, got {self.mode!r}")
-        if self.pose not in ("pnp", "gt"):
-            raise ValueError(f"pose: expected pnp or gt, got {self.pose!r}")
-        if self.lr_schedule_unit not in ("epoch", "step"):
-            raise ValueError(f"lr_schedule_unit: expected epoch or step, got {self.lr_schedule_unit!r}")
-        if self.batch_size < 1 or (self.steps is not None and self.steps < 1) or self.epochs < 1:
-            raise ValueError("batch_size, steps and epochs must be positive")
-        if self.prior is not None and self.prior not in FILLS:
-            raise ValueError(f"prior: expected none or one of {FILLS}, got {self.prior!r}")
-        if not self.prior_reach >= 0 or (self.outside_bound is not None and not self.outside_bound > 0):
-            raise ValueError(f"prior_reach, outside_bound: expected >= 0 and > 0 (or none), got {self.prior_reach}, "
-                             f"{self.outside_bound}")
-        if self.holdout is not None and not 0 <= self.holdout[0] <= self.holdout[1] < 1:
-            raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads: expected a positive number of CPU threads or none, got {self.threads}")
-        if not self.cache_mb >= 0:
-            raise ValueError(f"cache_mb: expected a memory budget >= 0 MiB, got {self.cache_mb}")
-        if self.time_limit is not None and not self.time_limit > 0:
-            raise ValueError(f"time_limit: expected a positive number of seconds, got {self.time_limit}")
-        if not self.data:
-            raise ValueError("data: a folder of sequence folders is required")
-
-
-CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
-                        lr_halve_every=400, prior="linear", outside_bound=1.0, prior_reach=0.0, holdout=None,
-                        lambda_d=1e-3, offsets=(-1, 1), log_every=10)
-"""A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
-``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
-stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
-network learns to correct -- by at most a factor e inside the convex hull of the sparse points, where
-the fill interpolates, and by at most e outside it too, where the fill only extrapolates the nearest point
-(``prior``, ``prior_bound``, ``outside_bound``; ``prior_reach = 0``: the bare hull). A wider bound outside,
-e^3, let single seeds push dark or textureless regions beyond the sensor to the depth cap (measured in
-``benchmarks/README.md``). The untrained
-network is the fill, and training improves on it. The paper's recipe (the :class:`TrainConfig` defaults)
-stays the one for GPUs."""
-
-RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
-"""Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""
-
-
-def resolve_recipe(recipe: str, device: str = "auto") -> str:
-    """``auto`` -> ``paper`` when the run will use CUDA, else ``cpu``; other names are returned unchanged."""
-    if recipe != "auto":
-        if recipe not in RECIPES:
-            raise ValueError(f"recipe: expected auto, {', '.join(RECIPES)}, got {recipe!r}")
-        return recipe
-    cuda = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
-    return "paper" if cuda else "cpu"
-
-
-_TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout")
-
-CONFIG_VERSION = 2
-"""The conventions a stored config follows (sizes are (H, W)); a config of any other version is refused."""
-
-
-def check_config_version(values: dict, source: str = "config") -> dict:
-    """``values`` (a checkpoint's or a run's ``config.json``) with its ``config_version`` checked.
-
-    A config without one is read as this version; another version raises a ``ValueError`` naming ``source``.
-    """
-    version = int(values.get("config_version", CONFIG_VERSION))
-    if version != CONFIG_VERSION:
-        raise ValueError(f"{source}: config_version {version}, but this library reads version {CONFIG_VERSION} "
-                         "(sizes as [H, W]); write the config again with this version")
-    return {**values, "config_version": CONFIG_VERSION}
-
-
-def load_config(path: str | Path | None = None, clear: tuple[str, ...] | list[str] = (), default_recipe: str = "paper",
-                **overrides) -> TrainConfig:
-    """A :class:`TrainConfig`: the dataclass defaults, then its recipe's values, then a ``.toml`` /
-    ``.json`` file, then ``overrides`` (``None`` values ignored), then the fields named in ``clear``
-    set to ``None`` (the command line's ``--field none``).
-
-    Sizes (``size``, ``crop``) are (H, W).
-
-    The recipe is ``overrides["recipe"]``, else the file's ``recipe``, else ``default_recipe`` (the
-    command line passes ``auto``); ``auto`` is
-    resolved by :func:`resolve_recipe` for the run's ``device``, and the config stores the resolved name.
-    """
-    values: dict = {}
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file not found: {path}")
-        if path.suffix == ".toml":
-            import tomllib
-
-            values = tomllib.loads(path.read_text())
-        else:
-            values = json.loads(path.read_text())
-        values = check_config_version(values, str(path))
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"unknown config keys {unknown}; known: {sorted(names)}")
-    recipe = resolve_recipe(str(values.get("recipe", default_recipe)), str(values.get("device", "auto")))
-    values = {**RECIPES[recipe], **values, "recipe": recipe}
-    bad = sorted(set(clear) - names)
-    if bad:
-        raise ValueError(f"clear: unknown config keys {bad}")
-    values.update({k: None for k in clear})
-    for key in _TUPLE_KEYS:
-        if values.get(key) is not None:
-            values[key] = tuple(values[key])
-    cfg = TrainConfig(**values)
-    cfg.validate()
-    return cfg
 
 
 # ----------------------------------------------------------------------------- data order
@@ -292,15 +113,22 @@ class EpochSampler(torch.utils.data.Sampler):
 # ----------------------------------------------------------------------------- helpers
 
 
-def build_model(cfg: TrainConfig) -> torch.nn.Module:
+def build_model(cfg: TrainConfig, say: Callable[[str], object] | None = None) -> torch.nn.Module:
+    """The network of ``cfg``; its RGB encoder starts from ``cfg.imagenet_weights``
+    (:func:`selfdeco_lite.datasets.imagenet.resolve_imagenet_weights`: ``auto``, a file or none), and ``say``
+    (e.g. ``print``) gets one line saying which start it took, whenever ImageNet weights were asked for."""
+    from .datasets.imagenet import resolve_imagenet_weights
     from .model import SelfDeco, load_imagenet_weights
 
     model = SelfDeco(variant=cfg.variant, encoder=cfg.encoder, min_depth=cfg.min_depth, max_depth=cfg.max_depth,
                      width=cfg.width, init_depth=cfg.init_depth, full_res=cfg.full_res, prior=cfg.prior,
                      prior_bound=cfg.prior_bound, outside_bound=cfg.outside_bound,
                      pac_in_encoder=cfg.pac_in_encoder, prior_reach=cfg.prior_reach)
-    if cfg.imagenet_weights:
-        load_imagenet_weights(model, cfg.imagenet_weights)
+    path, note = resolve_imagenet_weights(cfg.imagenet_weights, cfg.encoder, cfg.width)
+    if path is not None:
+        load_imagenet_weights(model, path)
+    if say is not None and cfg.imagenet_weights is not None:
+        say(note)
     return model
 
 
@@ -345,23 +173,78 @@ def _set_rng_state(state: dict) -> None:
     random.setstate((3, tuple(state["python"]), None))
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Read a checkpoint written by :class:`Trainer` (``weights_only=True``)."""
+def previous_checkpoint_path(path: str | Path) -> Path:
+    """Where the checkpoint before ``path`` is kept: ``RUN/checkpoint.pt`` -> ``RUN/checkpoint.prev.pt``."""
     path = Path(path)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Read a checkpoint written by :class:`Trainer` (``weights_only=True``).
+
+    Raises ``FileNotFoundError`` or a ``ValueError`` naming the file (a truncated or foreign file), which also
+    names the previous checkpoint (:func:`previous_checkpoint_path`) when there is one beside it.
+    """
+    try:
+        return _read_checkpoint(Path(path), map_location)
+    except ValueError as e:
+        prev = previous_checkpoint_path(path)
+        if not prev.is_file():
+            raise
+        raise ValueError(f"{e}; the previous checkpoint {prev} is beside it") from None
+
+
+def _read_checkpoint(path: Path, map_location: str | torch.device) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # a text file, a truncated file, a pickle with foreign classes ...
-        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {e})") from None
+        reason = str(e).splitlines()[0] if str(e) else ""
+        reason = reason.split(". ")[0] if len(reason) > 100 else reason  # torch adds advice after the first sentence
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {reason})") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt:
         raise ValueError(f"{path}: not a selfdeco_lite checkpoint (no 'model' entry)")
     return ckpt
 
 
-def _save_checkpoint(path: Path, payload: dict) -> None:
-    with io.atomic_write(path) as tmp:
-        torch.save(payload, tmp)
+class CheckpointError(OSError):
+    """A checkpoint could not be written (a full disk, no permission); the last good one is left as it was.
+
+    The message is one line: the folder, what was needed and what is free, and the last good checkpoint.
+    """
+
+
+def _serialise(payload: dict) -> memoryview:
+    """``torch.save`` into memory: the size is known before the disk is touched, and a full disk is then a
+    plain ``OSError`` of the write (``torch.save`` to a file reports it as a ``RuntimeError`` of its zip writer)."""
+    buf = BytesIO()
+    torch.save(payload, buf)
+    return buf.getbuffer()
+
+
+def _keep_as_previous(path: Path, prev: Path) -> None:
+    """Make ``prev`` a second name of the complete checkpoint at ``path`` (a hard link, replaced atomically), so
+    that ``path`` itself is never missing; where the file system has no hard links, ``path`` is renamed to
+    ``prev`` (then, until the new checkpoint is renamed into place, ``prev`` is the complete one)."""
+    link = prev.with_name(f".{prev.stem}.tmp-link{prev.suffix}")
+    link.unlink(missing_ok=True)
+    try:
+        os.link(path, link)
+        os.replace(link, prev)
+    except OSError:
+        link.unlink(missing_ok=True)
+        os.replace(path, prev)
+
+
+def _write_failure(path: Path, n_bytes: int, err: OSError, last_good: str) -> str:
+    """The one-line message of a checkpoint that could not be written."""
+    need = n_bytes / 2**20
+    if err.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+        free = shutil.disk_usage(path.parent).free / 2**20
+        return (f"no space left in {path.parent} for the checkpoint: {need:.1f} MB needed, {free:.1f} MB free; "
+                f"{last_good}")
+    return f"could not write the checkpoint {path} ({err.strerror or err}); {last_good}"
 
 
 # ----------------------------------------------------------------------------- trainer
@@ -397,7 +280,18 @@ class Trainer:
             seeds the process-wide generators of torch, NumPy and ``random`` with it (the network's initial
             weights come from torch's), and derives the data order and augmentation from it.
         dist_env: rank and world size (default :meth:`DistEnv.from_env`: torchrun's environment, else one process).
+
+    Before training, every file of the training (and validation) data is read once
+    (:meth:`selfdeco_lite.data.SequenceDataset.check_frames`, :attr:`frame_check`): a damaged file stops the
+    run here, naming it (``cfg.skip_bad_frames``: its frames are left out and listed instead), and frames
+    without any sparse point are left out as targets and counted in one line on stderr.
     """
+
+    resume_hint = "`Trainer(cfg, resume=True).fit()`"
+    """How to continue after an interrupt, in the line :meth:`fit` prints (the command line says ``--resume``)."""
+    pause_on_interrupt = True
+    """Whether :meth:`fit` turns the first SIGINT / SIGTERM into a pause (``False``: Python's default, an
+    immediate ``KeyboardInterrupt`` -- for a caller that goes on with the trained model after ``fit``)."""
 
     def __init__(self, cfg: TrainConfig, resume: bool = False, *, seed: int | None = None,
                  dist_env: DistEnv | None = None):
@@ -433,6 +327,9 @@ class Trainer:
                                                pose="gt" if pose == "gt" else _no_pose, augment=None, with_gt=True,
                                                seed=cfg.seed, prior=cfg.prior, prior_reach=cfg.prior_reach,
                                                cache_mb=cfg.cache_mb)
+        self.frame_check = self._check_frames(self.dataset, "training")
+        if self.val_dataset is not None:
+            self._check_frames(self.val_dataset, "validation")
         self.sampler = EpochSampler(len(self.dataset), cfg.seed, self.rank, self.world)
         # (min, max) measured-pixel fraction of the training inputs, stored in checkpoints (see ModelPredictor)
         self.density: tuple[float, float] | None = None
@@ -443,7 +340,7 @@ class Trainer:
         self.steps_per_epoch = max(1, len(self.sampler) // cfg.batch_size)
         self.total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * self.steps_per_epoch
 
-        self.model = build_model(cfg).to(self.device)
+        self.model = build_model(cfg, say=print if self.rank == 0 and not resume else None).to(self.device)
         self.net = self.model
         if self.world > 1:
             self.net = torch.nn.parallel.DistributedDataParallel(
@@ -454,6 +351,9 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: 0.5 ** (step // max(1, halve)))
         self.step = self.epoch = self.batch_in_epoch = 0
         self.history: list[dict] = []
+        self.interrupted: str | None = None  # the signal that stopped the last fit(), if one did
+        self._last_good: tuple[Path, int] | None = None  # (file, step) of this run's newest complete checkpoint
+        self._at_path: tuple[int, int, int] | None = None  # (step, epoch, batch) of this run's checkpoint.pt
         if resume:
             self._resume()
         elif self.rank == 0:
@@ -466,11 +366,28 @@ class Trainer:
     def checkpoint_path(self) -> Path:
         return self.out / "checkpoint.pt"
 
+    def _notice(self, message: str) -> None:
+        """One line on stderr (rank 0 only): what the run did that its log does not show."""
+        if self.rank == 0:
+            print(message, file=sys.stderr, flush=True)
+
+    def _check_frames(self, dataset: SequenceDataset, what: str) -> FrameCheck:
+        """:meth:`SequenceDataset.check_frames` with the config's ``skip_bad_frames``, its findings in one line each."""
+        report = dataset.check_frames(skip_damaged=self.cfg.skip_bad_frames, keep_decoded=self.cfg.num_workers == 0,
+                                      progress=self.cfg.progress and self.rank == 0)
+        if report.damaged:
+            self._notice(f"left out {report.left_out_damaged} {what} sample(s) of {len(report.damaged)} damaged "
+                         f"file(s) (--skip-bad-frames): {report.damaged_line()}")
+        if report.no_points:
+            self._notice(report.no_points_line(what))
+        return report
+
     def _sparse_stats(self, n: int = 48) -> tuple[tuple[float, float], float]:
         """((min, max) fraction of pixels with a measurement, fraction of measurements beyond ``max_depth``)
-        over (up to) ``n`` training samples spread over the data."""
+        over (up to) ``n`` training samples spread over the data (their stored sparse maps)."""
         idx = np.linspace(0, len(self.dataset) - 1, min(n, len(self.dataset))).round().astype(int)
-        sparse = [self.dataset.sequences[k].frame(t).sparse for k, t in (self.dataset.items[int(i)] for i in idx)]
+        sparse = [_read_image(self.dataset.sequences[k], t, "sparse")
+                  for k, t in (self.dataset.items[int(i)] for i in idx)]
         density = [float((s > 0).mean()) for s in sparse]
         values = np.concatenate([s[s > 0] for s in sparse]) if any((s > 0).any() for s in sparse) else np.zeros(1)
         return (min(density), max(density)), float((values > self.cfg.max_depth).mean())
@@ -490,13 +407,65 @@ class Trainer:
                 "config": json.dumps(dataclasses.asdict(self.cfg)), "format": "selfdeco_lite/1"}
 
     def save(self) -> None:
+        """Write ``RUN/checkpoint.pt`` (rank 0) and keep the one before it as ``RUN/checkpoint.prev.pt``.
+
+        The checkpoint is serialised in memory, written to a temporary file in ``RUN``, fsynced and renamed onto
+        ``checkpoint.pt``; the one it replaces, if this run wrote or resumed it at an earlier step, is kept as
+        ``checkpoint.prev.pt`` (a hard link made before the rename), so at every instant a complete checkpoint
+        exists under one of the two names (a new run in an old run's folder drops that run's previous one). A
+        failure (a full disk) raises :class:`CheckpointError` with one line -- the folder, the MB needed and free,
+        the last good checkpoint -- and leaves no temporary file. Saving the state already on disk does nothing.
+        """
         if self.rank == 0:
-            _save_checkpoint(self.checkpoint_path, self.state())
+            self._write_checkpoint()
         if self.world > 1:
             dist.barrier()
 
+    def _write_checkpoint(self) -> None:
+        key = (self.step, self.epoch, self.batch_in_epoch)
+        if self._at_path == key:
+            return
+        data = _serialise(self.state())
+        path, prev = self.checkpoint_path, previous_checkpoint_path(self.checkpoint_path)
+        try:
+            with io.atomic_write(path) as tmp:
+                tmp.write_bytes(data)
+                if self._at_path is not None and self._at_path[0] != self.step:  # this run's, an earlier step
+                    _keep_as_previous(path, prev)
+                elif self._last_good is None:  # a new run replaces an earlier run's checkpoint, and its previous one
+                    prev.unlink(missing_ok=True)
+        except OSError as e:
+            raise CheckpointError(_write_failure(path, len(data), e, self._last_good_text())) from None
+        self._at_path, self._last_good = key, (path, self.step)
+
+    def _last_good_text(self) -> str:
+        if self._last_good is None:
+            return "no checkpoint of this run has been written yet"
+        path, step = self._last_good
+        return f"the last good checkpoint is {path} (step {step})"
+
+    def _load_for_resume(self) -> dict:
+        """``checkpoint.pt``, or ``checkpoint.prev.pt`` (with a warning) when the first cannot be read."""
+        path, prev = self.checkpoint_path, previous_checkpoint_path(self.checkpoint_path)
+        try:
+            ckpt = _read_checkpoint(path, self.device)
+        except (FileNotFoundError, ValueError) as e:
+            if not prev.is_file():
+                raise
+            first = e
+        else:
+            self._at_path, self._last_good = (ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]), (path, ckpt["step"])
+            return ckpt
+        try:
+            ckpt = _read_checkpoint(prev, self.device)
+        except (FileNotFoundError, ValueError) as e:
+            raise ValueError(f"cannot resume: {first}; and {e}") from None
+        self._last_good = (prev, ckpt["step"])  # checkpoint.pt is damaged: the next save replaces it, prev stays
+        self._notice(f"warning: {first}; resuming from the previous checkpoint {prev} (step {ckpt['step']})")
+        return ckpt
+
     def _resume(self) -> None:
-        ckpt = load_checkpoint(self.checkpoint_path, map_location=self.device)
+        ckpt = self._load_for_resume()
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
@@ -566,11 +535,40 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def _loader(self) -> torch.utils.data.DataLoader:
+        workers = self.cfg.num_workers
         return torch.utils.data.DataLoader(self.dataset, batch_size=self.cfg.batch_size, sampler=self.sampler,
-                                           num_workers=self.cfg.num_workers, collate_fn=collate, drop_last=True)
+                                           num_workers=workers, collate_fn=collate, drop_last=True,
+                                           worker_init_fn=_workers_ignore_interrupts if workers else None)
 
     def fit(self) -> dict:
-        """Train until ``total_steps``; returns the last logged values."""
+        """Train until ``total_steps``, ``time_limit`` or an interrupt; returns the last logged values and
+        ``"interrupted"``: whether a signal stopped the run (:attr:`interrupted` names it, else ``None``).
+
+        An interrupt pauses the run: the first SIGINT (Ctrl-C, a Jupyter kernel interrupt) or SIGTERM lets the
+        current step finish, writes the checkpoint, prints one line on stderr (``stopped at step N ...;
+        `Trainer(cfg, resume=True).fit()` continues``, :attr:`resume_hint`) and returns; resuming then reaches
+        exactly the weights of an uninterrupted run. A second one aborts at once with :class:`TrainingAborted`
+        (a ``KeyboardInterrupt`` naming the last good checkpoint, which is intact on disk). The handlers are
+        installed for the duration of ``fit`` in the main thread only (elsewhere nothing changes) and the
+        previous ones are restored afterwards. Under torchrun all ranks stop after the same step.
+        """
+        with _PauseOnSignal(self.pause_on_interrupt) as pause:
+            try:
+                last, reason = self._train_loop(pause)
+                self.save()
+            except KeyboardInterrupt:
+                how = "a second interrupt" if pause.received else "an interrupt"
+                raise TrainingAborted(f"aborted at step {self.step} by {how}; {self._last_good_text()}") from None
+        self.interrupted = reason if reason in _PauseOnSignal.SIGNALS else None
+        if self.interrupted:
+            self._notice(f"stopped at step {self.step} ({self.interrupted}); checkpoint {self.checkpoint_path}; "
+                         f"{self.resume_hint} continues")
+        elif self.rank == 0:
+            self._plot()
+        return {**last, "interrupted": self.interrupted is not None}
+
+    def _train_loop(self, pause: _PauseOnSignal) -> tuple[dict, str | None]:
+        """The epochs and steps of :meth:`fit`: (the last logged values, why it stopped early or ``None``)."""
         cfg = self.cfg
         show = progress_enabled(cfg.progress) and self.rank == 0
         bar = None
@@ -579,6 +577,7 @@ class Trainer:
 
             bar = tqdm(total=self.total_steps, initial=self.step, desc="train", unit="step", dynamic_ncols=True)
         last: dict = {}
+        reason = None
         t_last, n_img = time.perf_counter(), 0
         t_start = t_last
         try:
@@ -603,32 +602,34 @@ class Trainer:
                     if self.step % cfg.checkpoint_every == 0:
                         self.save()
                     end_of_epoch = self.batch_in_epoch >= self.steps_per_epoch
-                    if (self.step >= self.total_steps and not end_of_epoch) or self._out_of_time(t_start):
+                    if self.step >= self.total_steps and not end_of_epoch:
+                        break
+                    if reason := self._stop_reason(t_start, pause):
                         break
                 else:
                     self.epoch += 1
                     self.batch_in_epoch = 0
                     if not cfg.val_every:
                         self._validate_and_log(epoch=self.epoch - 1)
-                    if self.step < self.total_steps and not self._out_of_time(t_start):
+                    if self.step < self.total_steps and not (reason := self._stop_reason(t_start, pause)):
                         continue
                 break
         finally:
             if bar is not None:
                 bar.close()
-        self.save()
-        if self.rank == 0:
-            self._plot()
-        return last
+        return last, reason
 
-    def _out_of_time(self, t_start: float) -> bool:
-        """Whether the time limit is reached -- decided on rank 0 and shared, so all ranks stop together."""
-        if self.cfg.time_limit is None:
-            return False
-        flag = torch.tensor([float(time.perf_counter() - t_start >= self.cfg.time_limit)], device=self.device)
+    def _stop_reason(self, t_start: float, pause: _PauseOnSignal) -> str | None:
+        """Why to stop after this step -- a signal's name, ``"time"`` (``time_limit``) or ``None`` -- agreed by all
+        ranks (the largest of :data:`_STOP_REASONS`), so that they stop together."""
+        reason = pause.received
+        if reason is None and self.cfg.time_limit is not None and time.perf_counter() - t_start >= self.cfg.time_limit:
+            reason = "time"
         if self.world > 1:
-            dist.broadcast(flag, src=0)
-        return bool(flag.item())
+            code = torch.tensor([_STOP_REASONS.index(reason)], device=self.device)
+            dist.all_reduce(code, op=dist.ReduceOp.MAX)
+            reason = _STOP_REASONS[int(code.item())]
+        return reason
 
     def _validate_and_log(self, epoch: int | None = None) -> None:
         """Validation metrics to ``val.csv``; ``epoch`` is the (0-based) epoch just finished."""
@@ -655,16 +656,71 @@ class Trainer:
             save_figure(training_curves(self.out / "log.csv", self.out / "val.csv"), self.out / "curves.png")
 
 
+class TrainingAborted(KeyboardInterrupt):
+    """An interrupt stopped :meth:`Trainer.fit` at once (a second one, or the first with ``pause_on_interrupt``
+    off); the message names the last good checkpoint, which is intact."""
+
+
+_STOP_REASONS = (None, "time", "SIGINT", "SIGTERM")
+"""Why a run stops early, in increasing precedence (the ranks agree on the largest)."""
+
+
+class _PauseOnSignal:
+    """``with _PauseOnSignal() as pause``: the first SIGINT or SIGTERM is only recorded (``pause.received``, its
+    name) for the training loop to stop after its step; a second one raises ``KeyboardInterrupt`` at once.
+
+    Installed only when ``enabled`` and in the main thread (``signal.signal`` works nowhere else; elsewhere nothing
+    changes, ``pause.installed`` is ``False``); the previous handlers come back on exit.
+    """
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = bool(enabled)
+
+    def __enter__(self) -> _PauseOnSignal:
+        self.received: str | None = None
+        self._previous: dict = {}
+        if self.enabled and threading.current_thread() is threading.main_thread():
+            for name in self.SIGNALS:
+                if hasattr(signal, name):
+                    self._previous[getattr(signal, name)] = signal.signal(getattr(signal, name), self._handle)
+        return self
+
+    @property
+    def installed(self) -> bool:
+        return bool(self._previous)
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signal.Signals(signum).name
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, signal.SIG_DFL if previous is None else previous)
+
+
+def _workers_ignore_interrupts(worker_id: int) -> None:
+    """DataLoader workers leave SIGINT / SIGTERM to the main process, which finishes its step and then stops
+    them (a terminal's Ctrl-C reaches every process of its group)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def _no_pose(seq: io.SequenceFolder, offsets) -> tuple[np.ndarray, np.ndarray]:
     """Validation needs no poses: all flagged invalid."""
     n = len(seq)
     return np.tile(np.eye(4), (n, len(offsets), 1, 1)), np.zeros((n, len(offsets)), dtype=bool)
 
 
-def train(cfg: TrainConfig, resume: bool = False) -> dict:
-    """Train (and clean up the process group under torchrun)."""
+def train(cfg: TrainConfig, resume: bool = False, resume_hint: str | None = None) -> dict:
+    """Train (and clean up the process group under torchrun); ``resume_hint``: see :attr:`Trainer.resume_hint`."""
     try:
-        return Trainer(cfg, resume=resume).fit()
+        trainer = Trainer(cfg, resume=resume)
+        if resume_hint is not None:
+            trainer.resume_hint = resume_hint
+        return trainer.fit()
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

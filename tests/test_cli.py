@@ -150,6 +150,81 @@ def test_top_level_help_lists_the_commands():
         assert command in out.stdout
 
 
+TORCH_FREE_HELP = """
+import sys
+from selfdeco_lite.cli import build_parser, main
+for argv in (["--help"], ["train", "--help"], ["poses", "--help"], ["evaluate", "--help"]):
+    try:
+        main(argv)
+    except SystemExit as e:
+        assert e.code == 0, (argv, e.code)
+build_parser("train").parse_args(["train", "DATA", "--out", "RUN", "--steps", "3", "--skip-bad-frames"])
+print("imported:", sorted(m for m in ("torch", "cv2", "numpy") if m in sys.modules))
+"""
+
+
+def test_help_and_the_train_parser_import_no_torch():
+    """``--help`` and ``train --help`` (and poses', evaluate's) build their parsers from selfdeco_lite.config."""
+    out = subprocess.run([sys.executable, "-c", TORCH_FREE_HELP], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.splitlines()[-1] == "imported: []"
+    assert "--skip-bad-frames" in out.stdout and "keypoints (default: xfeat)" in out.stdout
+
+
+def test_the_choice_lists_have_one_definition():
+    from selfdeco_lite import baselines, config, keypoints, model, train
+
+    assert train.TrainConfig is config.TrainConfig and train.load_config is config.load_config
+    assert train.CPU_RECIPE is config.CPU_RECIPE and train.RECIPES is config.RECIPES
+    assert model.VARIANTS is config.VARIANTS and model.RESNET_BLOCKS is config.RESNET_BLOCKS
+    assert keypoints.METHODS is config.METHODS and keypoints.DEFAULT_METHOD == config.DEFAULT_METHOD
+    assert baselines.BASELINES is config.BASELINES and baselines.FILLS is config.FILLS
+
+
+def test_a_command_parser_declares_only_its_own_arguments():
+    sub = next(a for a in build_parser("train")._actions if isinstance(a, argparse._SubParsersAction))
+    declared = {name: len(p._actions) > 1 for name, p in sub.choices.items()}  # beyond -h
+    assert declared == {name: name == "train" for name, _ in COMMANDS}
+
+
+@pytest.mark.parametrize("command, module, function", [("demo", "demo", "run_demo")])
+def test_commands_that_use_the_trained_model_stop_on_ctrl_c_instead_of_pausing(monkeypatch, tmp_path, capsys,
+                                                                               command, module, function):
+    """demo evaluates the model after ``Trainer.fit``: an interrupt must not pause it."""
+    import importlib
+
+    seen = []
+
+    def fake(*args, **kwargs):
+        seen.append(Trainer.pause_on_interrupt)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(importlib.import_module(f"selfdeco_lite.{module}"), function, fake)
+    assert main([command, "--out", str(tmp_path / "out")]) == 130
+    assert seen == [False] and Trainer.pause_on_interrupt is True  # restored
+    assert capsys.readouterr().err.strip() == "interrupted"
+
+
+def test_pretrained_pauses_on_ctrl_c_and_stops_before_exporting(monkeypatch, tmp_path, capsys):
+    """A pretrained build pauses like train (its checkpoint is written) and then stops: no half-trained export."""
+    from selfdeco_lite import pretrained
+
+    class Paused:
+        interrupted, step, checkpoint_path = "SIGINT", 7, tmp_path / "run" / "checkpoint.pt"
+
+    seen = []
+
+    def fake(*args, **kwargs):
+        seen.append(Trainer.pause_on_interrupt)
+        pretrained._stop_if_interrupted(Paused())
+
+    monkeypatch.setattr(pretrained, "build", fake)
+    assert main(["pretrained", "--out", str(tmp_path / "out")]) == 130
+    err = capsys.readouterr().err
+    assert seen == [True] and "build stopped at step 7" in err and "resumes" in err
+    assert main(["pretrained", "--model", "real"]) == 1 and "--source" in capsys.readouterr().err
+
+
 def test_train_pnp_without_cache_fails_clearly(data_root, tmp_path, capsys):
     args = [a for a in TINY if a not in ("--pose", "gt")]
     code = main(["train", str(data_root), "--out", str(tmp_path / "run"), "--steps", "1", "--pose", "pnp",

@@ -138,3 +138,24 @@ def test_script_dry_run_download_resume_and_hash_check(caches, monkeypatch, caps
     with pytest.raises(ValueError, match="does not start with"):
         mod.download("resnet18", bad, progress=False, opener=lambda req, timeout: _FakeResponse(payload[::-1], 200))
     assert not bad.exists() and list(bad.parent.iterdir()) == []
+
+
+def test_the_paper_recipe_starts_from_imagenet_when_present_and_says_so(caches, monkeypatch, capsys):
+    from selfdeco_lite import synthetic, train
+
+    data = caches / "data"
+    synthetic.write_synthetic_dataset(data, 1, frames=4, width=64, height=48)
+    kw = dict(data=str(data), size=(48, 64), pose="gt", batch_size=2, steps=1, progress=False, encoder="resnet18")
+    assert train.load_config(None, recipe="paper", **kw).imagenet_weights == "auto"
+    assert train.load_config(None, recipe="cpu", **kw).imagenet_weights is None  # width 0.25: no such weights
+    cfg = train.load_config(None, recipe="paper", out=str(caches / "a"), **kw)
+    train.Trainer(cfg)
+    assert "random initialisation -- no ImageNet resnet18 weights" in capsys.readouterr().out
+    real, state = _torchvision_file(imagenet.torch_hub_dir())
+    spec = dataclasses.replace(imagenet.TORCHVISION_RESNETS["resnet18"], url="https://x/" + real.name)
+    monkeypatch.setitem(imagenet.TORCHVISION_RESNETS, "resnet18", spec)
+    trainer = train.Trainer(train.load_config(None, recipe="paper", out=str(caches / "b"), **kw))
+    assert f"ImageNet weights from {real}" in capsys.readouterr().out
+    assert torch.equal(trainer.model.rgb_encoder.layer1[0].conv1.weight, state["layer1.0.conv1.weight"])
+    train.Trainer(train.load_config(None, ["imagenet_weights"], recipe="paper", out=str(caches / "c"), **kw))
+    assert "ImageNet" not in capsys.readouterr().out

@@ -74,3 +74,56 @@ def test_evaluate_regions_scores_the_far_pixels_and_needs_gt(tmp_path, data_root
     assert res["rmse_far"] > res["rmse"], "far from the points the fill is worse than on average"
     with pytest.raises(ValueError, match="gt/"):
         evaluate.evaluate_regions({"nn": nn}, tmp_path)
+
+
+# ----------------------------------------------------------------------------- the real-frames model
+
+needs_real = pytest.mark.skipif(not pretrained.REAL_WEIGHTS.is_file(), reason="no shipped real model")
+
+
+@needs_real
+def test_real_weights_match_their_card_and_are_small():
+    card = pretrained.card("real")
+    assert pretrained.verify("real") == card["sha256"]
+    assert pretrained.path("real").stat().st_size == card["bytes"] <= 4_000_000, "at most 4 MB in the repository"
+    ckpt = train.load_checkpoint(pretrained.path("real"))
+    assert ckpt["dtype"] == "float16" and "optimizer" not in ckpt and ckpt["step"] == card["steps"]
+    assert json.loads(ckpt["config"])["recipe"] == "cpu" and card["steps"] == pretrained.REAL_RECIPE["steps"]
+    assert (pretrained.ROOT / "MODEL_CARD_real.md").read_text().count(card["sha256"]) == 1
+
+
+@needs_real
+def test_real_model_reproduces_its_card_on_the_shipped_frames(tmp_path):
+    card = pretrained.card("real")
+    sets = pretrained.real_evaluation_sets(tmp_path)
+    assert set(sets) == {"shipped frames, LiDAR", "shipped frames, 500 uniform"} <= set(card["metrics"])
+    got = pretrained.evaluate_real({"pretrained (float16)": pretrained.load("real")}, sets)
+    for key, methods in got.items():
+        assert set(methods) == set(card["metrics"][key])
+        for name, metrics in methods.items():
+            for m in ("rmse", "mae", "rmse_far", "rmse_beyond", "mae_beyond"):
+                assert metrics[m] == pytest.approx(card["metrics"][key][name][m], rel=1e-3, abs=1e-4), (key, name, m)
+    lidar = got["shipped frames, LiDAR"]
+    assert lidar["linear fill"]["images_beyond"] == 36, "the LiDAR pattern leaves every frame a region beyond it"
+
+
+def test_unknown_model_names_are_refused():
+    with pytest.raises(ValueError, match="shipped models are"):
+        pretrained.load("kitti")
+
+
+def test_real_evaluation_sets_resample_the_shipped_frames(tmp_path):
+    from selfdeco_lite import io, sample_data
+
+    sets = pretrained.real_evaluation_sets(tmp_path)
+    lidar, given = io.read_sequence(sets["shipped frames, LiDAR"]), io.read_sequence(sample_data.real_indoor())
+    assert len(lidar) == len(given) == 36 and lidar.stems == given.stems
+    f, g = lidar.frame(0), given.frame(0)
+    np.testing.assert_array_equal(f.gt, g.gt)
+    rows = np.nonzero((f.sparse > 0).any(axis=1))[0]
+    assert rows.min() > g.gt.shape[0] * 0.4, "nothing above the top beam (1 degree below the optical axis)"
+    assert (f.sparse > 0).sum() > 500 and np.all(f.sparse[f.sparse > 0] == f.gt[f.sparse > 0])
+    copied = pretrained._copy_frames(sample_data.real_indoor(), tmp_path / "part", range(2, 5))
+    part = io.read_sequence(copied)
+    assert part.stems == given.stems[2:5] and part.poses.shape[0] == 3
+    np.testing.assert_array_equal(part.frame(1).sparse, given.frame(3).sparse)

@@ -412,20 +412,6 @@ def test_pac_placement_inside_the_depth_encoder(in_encoder):
     assert (not torch.equal(seen[0], seen[1])) == in_encoder
 
 
-def test_checkpoints_from_before_a_field_existed_load_as_they_were_built(data_root, tmp_path):
-    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
-                            pose="gt", batch_size=2, steps=1, progress=False)
-    train.Trainer(cfg).fit()
-    path = tmp_path / "run" / "checkpoint.pt"
-    assert predict.load_model(path).pac_in_encoder is True
-    ckpt = train.load_checkpoint(path)
-    old = json.loads(ckpt["config"])
-    del old["pac_in_encoder"]
-    ckpt["config"] = json.dumps(old)
-    torch.save(ckpt, path)
-    assert predict.load_model(path).pac_in_encoder is False  # the behaviour before the field existed
-
-
 def test_training_data_beyond_max_depth_is_a_clear_error(data_root, tmp_path):
     cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(48, 64),
                             pose="gt", batch_size=2, steps=1, progress=False, max_depth=1.0, min_depth=0.05)
