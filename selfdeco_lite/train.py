@@ -46,6 +46,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from io import BytesIO
@@ -71,7 +72,8 @@ from .utils import progress_enabled
 
 __all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "CONFIG_VERSION", "check_config_version",
            "load_config", "DistEnv", "Trainer", "NonFiniteLossError", "CheckpointError", "TrainingAborted",
-           "EpochSampler", "train", "load_checkpoint", "previous_checkpoint_path", "build_model"]
+           "EpochSampler", "train", "load_checkpoint", "previous_checkpoint_path", "build_model", "SPARSE_TERM_WARN",
+           "SparseTermWarning"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -111,6 +113,14 @@ class EpochSampler(torch.utils.data.Sampler):
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+SPARSE_TERM_WARN = 5.0
+"""``lambda_d * N`` (summed sparse-depth term against the photometric term's 1) from which :class:`Trainer` warns."""
+
+
+class SparseTermWarning(UserWarning):
+    """The summed sparse-depth term outweighs the photometric term by :data:`SPARSE_TERM_WARN` or more."""
 
 
 def build_model(cfg: TrainConfig, say: Callable[[str], object] | None = None) -> torch.nn.Module:
@@ -390,6 +400,7 @@ class Trainer:
                   for k, t in (self.dataset.items[int(i)] for i in idx)]
         density = [float((s > 0).mean()) for s in sparse]
         values = np.concatenate([s[s > 0] for s in sparse]) if any((s > 0).any() for s in sparse) else np.zeros(1)
+        self._mean_density = float(np.mean(density))
         return (min(density), max(density)), float((values > self.cfg.max_depth).mean())
 
     def _check_depth_range(self) -> None:
@@ -399,6 +410,29 @@ class Trainer:
             raise ValueError(f"max_depth: {beyond:.1%} of the sparse depths of the training data are beyond "
                              f"max_depth = {self.cfg.max_depth:g} m, where the network's output saturates; use "
                              "--max-depth 90 (and --min-depth 1) for KITTI-like outdoor data, about 10 m indoors")
+        self._check_sparse_weight()
+
+    def sparse_term_weight(self) -> tuple[float, float]:
+        """``(N, lambda_d * N)``: the mean number of measured pixels per training image (at the training size)
+        and the weight the summed sparse-depth term (the paper's Eq. 3, ``depth_reduction = "sum"``) then has
+        against the photometric term's mean (weight 1): per unit depth error, ``lambda_d`` for each of ``N``
+        pixels. The paper's NYUv2 setting, 500 points: 0.5."""
+        cfg = self.cfg
+        h, w = cfg.crop or cfg.size or self.dataset.sequences[0].image_size
+        n = self._mean_density * h * w
+        return n, cfg.lambda_d * n if cfg.depth_reduction == "sum" else cfg.lambda_d
+
+    def _check_sparse_weight(self) -> None:
+        """One warning when the summed sparse-depth term outweighs the photometric one :data:`SPARSE_TERM_WARN`
+        times or more (KITTI's ~20k points per image: about 20)."""
+        if self.cfg.mode == "supervised" or self.cfg.lambda_d == 0 or self.cfg.depth_reduction != "sum":
+            return
+        n, weight = self.sparse_term_weight()
+        if weight >= SPARSE_TERM_WARN and self.rank == 0:
+            warnings.warn(f"the sparse-depth term sums over ~{n:.0f} measured pixels per image: lambda_d x N = "
+                          f"{weight:.1f} against the photometric term's 1 (the paper's NYUv2 setting, 500 points: "
+                          "0.5), so it dominates the loss; consider --depth-reduction mean or a smaller --lambda-d",
+                          SparseTermWarning, stacklevel=3)
 
     def state(self) -> dict:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "density": self.density,

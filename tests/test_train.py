@@ -320,3 +320,27 @@ def test_ddp_two_cpu_processes_hold_identical_weights(data_root, tmp_path):
     assert r1["writes"] == []  # only rank 0 logs and checkpoints
     assert {"config.json", "log.csv", "checkpoint.pt", "curves.png"} <= set(r0["writes"])
     assert [r["step"] for r in read_log(tmp_path / "run" / "log.csv")] == ["1", "2", "3"]
+
+
+def test_a_dominating_summed_sparse_term_warns_once(tmp_path):
+    import warnings
+
+    from selfdeco_lite import io, synthetic
+
+    data = tmp_path / "data"
+    synthetic.write_synthetic_dataset(data, 1, frames=4, width=64, height=48)
+    seq = io.read_sequence(io.find_sequences(data)[0])
+    n_true = np.mean([(seq.frame(i).sparse > 0).sum() for i in range(len(seq))])
+    kw = dict(data=str(data), pose="gt", batch_size=2, steps=1, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", train.SparseTermWarning)
+        quiet = train.Trainer(load_config(None, recipe="cpu", out=str(tmp_path / "a"), **kw))  # 1e-3 x N < 5
+    n, weight = quiet.sparse_term_weight()
+    assert n == pytest.approx(n_true, rel=0.05) and weight == pytest.approx(1e-3 * n)
+    lam = 2 * train.SPARSE_TERM_WARN / n
+    with pytest.warns(train.SparseTermWarning, match=r"lambda_d x N = 10\.0 .*--depth-reduction mean"):
+        train.Trainer(load_config(None, recipe="cpu", out=str(tmp_path / "b"), lambda_d=lam, **kw))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", train.SparseTermWarning)
+        train.Trainer(load_config(None, recipe="cpu", out=str(tmp_path / "c"), lambda_d=lam,
+                                  depth_reduction="mean", **kw))
