@@ -209,7 +209,6 @@ def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), st
     from .evaluate import make_predictor
     from .pose_cache import precompute_poses, read_pose_cache
     from .predict import ModelPredictor
-    from .train import Trainer, load_config
 
     torch.set_num_threads(threads)
     out, work = Path(out), Path(work)
@@ -231,19 +230,12 @@ def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), st
     caches = [read_pose_cache(p) for p in paths]
     poses_ok = int(sum(c.valid.sum() for c in caches))
     poses_total = int(sum(c.valid.sum() + len(c.reasons) for c in caches))
-    cfg = load_config(None, recipe="cpu", data=str(train_dir), out=str(work / "run"), steps=steps, pose="pnp",
-                      seed=r["seed"], progress=progress, checkpoint_every=200, **r["overrides"])
-    t0 = time.perf_counter()
-    trainer = Trainer(cfg, resume=(work / "run" / "checkpoint.pt").is_file())
-    trainer.fit()
-    _stop_if_interrupted(trainer)
-    train_s = time.perf_counter() - t0 + _previous_seconds(work)
-    (work / "train_seconds.txt").write_text(f"{train_s:.1f}\n")
+    n_steps, train_s = _train_cpu_recipe(train_dir, work, steps, r["seed"], r["overrides"], progress)
     weights = export(work / "run" / "checkpoint.pt", out / WEIGHTS.name)
     metrics = evaluate_rooms({"pretrained (float16)": ModelPredictor(weights),
                               "nearest fill": make_predictor(baseline="nn"),
                               "linear fill": make_predictor(baseline="linear")}, eval_dir)
-    c = {"recipe": r, "steps": trainer.step, "command": command, "commit": _git_commit(), "threads": threads,
+    c = {"recipe": r, "steps": n_steps, "command": command, "commit": _git_commit(), "threads": threads,
          "train_seconds": round(train_s, 1), "config": json.loads((work / "run" / "config.json").read_text()),
          "poses_ok": poses_ok, "poses_total": poses_total,
          "sha256": sha256_file(weights), "bytes": weights.stat().st_size, "metrics": metrics}
@@ -252,6 +244,23 @@ def build(out: str | Path = ROOT, work: str | Path = Path("runs/pretrained"), st
     with io.atomic_write(out / "MODEL_CARD.md") as tmp:
         tmp.write_text(_card_markdown(c))
     return c
+
+
+def _train_cpu_recipe(train_dir: Path, work: Path, steps: int, seed: int, overrides: dict,
+                      progress: bool) -> tuple[int, float]:
+    """Train (or resume) the CPU recipe on ``train_dir`` into ``work/run``: ``(steps reached, training seconds)``,
+    the seconds of interrupted earlier attempts included (``work/train_seconds.txt``)."""
+    from .train import Trainer, load_config
+
+    cfg = load_config(None, recipe="cpu", data=str(train_dir), out=str(work / "run"), steps=steps, pose="pnp",
+                      seed=seed, progress=progress, checkpoint_every=200, **overrides)
+    t0 = time.perf_counter()
+    trainer = Trainer(cfg, resume=(work / "run" / "checkpoint.pt").is_file())
+    trainer.fit()
+    _stop_if_interrupted(trainer)
+    train_s = time.perf_counter() - t0 + _previous_seconds(work)
+    (work / "train_seconds.txt").write_text(f"{train_s:.1f}\n")
+    return trainer.step, train_s
 
 
 def _stop_if_interrupted(trainer) -> None:
@@ -394,7 +403,7 @@ def build_real(source: str | Path, out: str | Path = ROOT, work: str | Path = Pa
     """
     from .pose_cache import precompute_poses, read_pose_cache
     from .predict import ModelPredictor
-    from .train import Trainer, load_checkpoint, load_config
+    from .train import load_checkpoint
 
     if threads is not None:
         torch.set_num_threads(threads)
@@ -406,15 +415,8 @@ def build_real(source: str | Path, out: str | Path = ROOT, work: str | Path = Pa
     cache = read_pose_cache(train_dir)
     poses_ok, poses_total = int(cache.valid.sum()), int(cache.valid.sum() + len(cache.reasons))
     if checkpoint is None:
-        cfg = load_config(None, recipe="cpu", data=str(train_dir), out=str(work / "run"), steps=steps or r["steps"],
-                          pose="pnp", seed=r["seed"], progress=progress, checkpoint_every=200, **r["overrides"])
-        t0 = time.perf_counter()
-        trainer = Trainer(cfg, resume=(work / "run" / "checkpoint.pt").is_file())
-        trainer.fit()
-        _stop_if_interrupted(trainer)
-        train_s = time.perf_counter() - t0 + _previous_seconds(work)
-        (work / "train_seconds.txt").write_text(f"{train_s:.1f}\n")
-        checkpoint, n_steps = work / "run" / "checkpoint.pt", trainer.step
+        n_steps, train_s = _train_cpu_recipe(train_dir, work, steps or r["steps"], r["seed"], r["overrides"], progress)
+        checkpoint = work / "run" / "checkpoint.pt"
         config = json.loads((work / "run" / "config.json").read_text())
     else:
         ckpt = load_checkpoint(checkpoint)

@@ -6,6 +6,7 @@ imports another test module or ``conftest``.
 
 from __future__ import annotations
 
+import io as pyio
 import struct
 import zlib
 from pathlib import Path
@@ -19,7 +20,7 @@ from selfdeco_lite.datasets import kitti
 H, W = 480, 640  # NYUv2's image size
 
 __all__ = ["H", "W", "tiny_K", "tiny_poses", "tiny_frames", "nyu_frame", "write_official_layout", "MI", "mat5_element",
-           "mat5_matrix", "mat5_bytes", "write_h5", "DRIVE", "write_selection", "write_kitti_drive"]
+           "mat5_matrix", "mat5_bytes", "write_h5", "DRIVE", "write_selection", "write_kitti_drive", "FakeResponse"]
 
 
 def tiny_K(height: int = 12, width: int = 16) -> np.ndarray:
@@ -162,3 +163,21 @@ def write_kitti_drive(tmp_path: Path, ids_depth, ids_rgb, h: int = 12, w: int = 
         io.write_depth_png(proj / "velodyne_raw" / "image_02" / f"{i:010d}.png", sp)
         truth.setdefault(i, {}).update(gt=gt, sparse=sp)
     return raw, dep, truth
+
+
+class FakeResponse(pyio.BytesIO):
+    """A ``urllib`` response for download tests: ``status`` 200 (all of ``data``) or 206 (a range from ``start``
+    of a ``total``-byte file), with the matching headers."""
+
+    def __init__(self, data: bytes, status: int, start: int = 0, total: int | None = None):
+        super().__init__(data)
+        self.status = status
+        self.headers = {"Content-Length": str(len(data))}
+        if status == 206:
+            self.headers["Content-Range"] = f"bytes {start}-{start + len(data) - 1}/{total}"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import io as pyio
 import urllib.request
 from pathlib import Path
 
 import pytest
 import torch
+from helpers import FakeResponse
 
 from selfdeco_lite.datasets import imagenet
 from selfdeco_lite.model import ResNetEncoder, SelfDeco, load_imagenet_weights
@@ -91,21 +91,6 @@ def test_auto_finds_torch_hub_files_checks_them_and_they_load(caches, monkeypatc
         imagenet.resolve_imagenet_weights("auto", "resnet18")
 
 
-class _FakeResponse(pyio.BytesIO):
-    def __init__(self, data: bytes, status: int, start: int = 0, total: int | None = None):
-        super().__init__(data)
-        self.status = status
-        self.headers = {"Content-Length": str(len(data))}
-        if status == 206:
-            self.headers["Content-Range"] = f"bytes {start}-{start + len(data) - 1}/{total}"
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
 def test_script_dry_run_download_resume_and_hash_check(caches, monkeypatch, capsys):
     mod = _load_script()
     assert mod.main(["--dry-run"]) == 0
@@ -123,7 +108,7 @@ def test_script_dry_run_download_resume_and_hash_check(caches, monkeypatch, caps
         rng = req.headers.get("Range")
         requests.append(rng)
         start = int(rng.split("=")[1].rstrip("-")) if rng else 0
-        return _FakeResponse(payload[start:], 206 if rng else 200, start, len(payload))
+        return FakeResponse(payload[start:], 206 if rng else 200, start, len(payload))
 
     out = imagenet.cache_dir() / src.name
     part = Path(str(mod.unverified_path(out)) + ".part")
@@ -136,7 +121,7 @@ def test_script_dry_run_download_resume_and_hash_check(caches, monkeypatch, caps
 
     bad = caches / "bad" / src.name
     with pytest.raises(ValueError, match="does not start with"):
-        mod.download("resnet18", bad, progress=False, opener=lambda req, timeout: _FakeResponse(payload[::-1], 200))
+        mod.download("resnet18", bad, progress=False, opener=lambda req, timeout: FakeResponse(payload[::-1], 200))
     assert not bad.exists() and list(bad.parent.iterdir()) == []
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import io
 import re
 import urllib.request
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import FakeResponse
 
 import selfdeco_lite as sd
 from selfdeco_lite import keypoints as kp
@@ -170,21 +170,6 @@ def test_verify_detects_wrong_files(tmp_path):
         assert mod.verify(WEIGHTS)[0]
 
 
-class _FakeResponse(io.BytesIO):
-    def __init__(self, data: bytes, status: int, start: int = 0, total: int | None = None):
-        super().__init__(data)
-        self.status = status
-        self.headers = {"Content-Length": str(len(data))}
-        if status == 206:
-            self.headers["Content-Range"] = f"bytes {start}-{start + len(data) - 1}/{total}"
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
 @needs_weights
 def test_download_resumes_and_verifies(tmp_path):
     mod = _load_script()
@@ -195,7 +180,7 @@ def test_download_resumes_and_verifies(tmp_path):
         requests.append(req.headers.get("Range"))
         rng = req.headers.get("Range")
         start = int(rng.split("=")[1].rstrip("-")) if rng else 0
-        return _FakeResponse(payload[start:], 206 if rng else 200, start, len(payload))
+        return FakeResponse(payload[start:], 206 if rng else 200, start, len(payload))
 
     out = tmp_path / "r2d2_WASF_N16.pt"
     mod.part_path(out).write_bytes(payload[:700_000])  # an interrupted earlier download
@@ -203,5 +188,5 @@ def test_download_resumes_and_verifies(tmp_path):
     assert requests == ["bytes=700000-"] and mod.verify(out)[0] and not mod.part_path(out).exists()
     corrupt = tmp_path / "c.pt"
     with pytest.raises(ValueError, match="sha256"):
-        mod.download(corrupt, progress=False, opener=lambda req, timeout: _FakeResponse(payload[::-1], 200))
+        mod.download(corrupt, progress=False, opener=lambda req, timeout: FakeResponse(payload[::-1], 200))
     assert not corrupt.exists() and not mod.part_path(corrupt).exists()
