@@ -139,7 +139,7 @@ def _interrupts_stop_training():
 # ----------------------------------------------------------------------------- poses
 
 def _add_poses(sub: argparse._SubParsersAction) -> None:
-    """poses DATA [--method xfeat] [--offsets -1 1] ..."""
+    """poses DATA [--method xfeat] [--offsets -1 1] [--matcher mnn|flann-ratio] [--ratio R] ..."""
     p = sub.add_parser(
         "poses", help=SUMMARIES["poses"],
         description="Estimate T_s_t for every frame and offset of every sequence folder under DATA and cache them in "
@@ -152,9 +152,32 @@ def _add_poses(sub: argparse._SubParsersAction) -> None:
                    help="per image (default: %(default)s)")
     p.add_argument("--weights", type=Path, default=None, help="weights file (required for r2d2: r2d2_WASF_N16.pt)")
     p.add_argument("--device", default="cpu", help="torch device for xfeat / r2d2 (default: cpu)")
+    p.add_argument("--matcher", choices=tuple(config.MATCHERS), default="mnn",
+                   help="mnn: exact mutual nearest neighbours (default); flann-ratio: the paper's FLANN matching "
+                        "with Lowe's ratio test (--ratio)")
+    p.add_argument("--ratio", type=float, default=None,
+                   help="Lowe's ratio (flann-ratio; default 0.8, as Ma et al.); with mnn: an extra ratio test")
+    p.add_argument("--max-depth-spread", type=float, default=None, metavar="M",
+                   help="drop a keypoint whose sparse depths within the lifting radius differ by more than M metres "
+                        "(a depth edge; default: keep it)")
+    p.add_argument("--radius", type=float, default=None,
+                   help="lifting radius in pixels (default: the long image side / 45)")
+    p.add_argument("--pnp", choices=config.PNP_METHODS, default="magsac",
+                   help="robust PnP solver (default magsac: MAGSAC++; epnp: classic RANSAC with EPnP)")
     p.add_argument("--overwrite", action="store_true", help="recompute existing caches")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_poses)
+
+
+def pose_options_from_args(args: argparse.Namespace) -> dict:
+    """The :class:`~selfdeco_lite.pose.PoseOptions` fields that ``poses``' matching, lifting and PnP flags set."""
+    ratio = args.ratio if args.ratio is not None else (0.8 if args.matcher == "flann-ratio" else None)
+    if ratio is not None and not 0 < ratio <= 1:
+        raise ValueError(f"--ratio: expected a ratio in (0, 1], got {ratio:g}")
+    if args.max_depth_spread is not None and args.max_depth_spread < 0:
+        raise ValueError(f"--max-depth-spread: expected metres >= 0, got {args.max_depth_spread:g}")
+    return {**config.MATCHERS[args.matcher], "ratio": ratio, "max_depth_spread": args.max_depth_spread,
+            "radius": args.radius, "pnp": args.pnp}
 
 
 def _run_poses(args: argparse.Namespace) -> int:
@@ -168,7 +191,7 @@ def _run_poses(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     paths = precompute_poses(args.data, method=args.method, offsets=args.offsets, overwrite=args.overwrite,
                              progress=not args.quiet, device=args.device, weights=args.weights,
-                             max_keypoints=args.max_keypoints)
+                             max_keypoints=args.max_keypoints, **pose_options_from_args(args))
     for path in paths:
         cache = read_pose_cache(path.parent, args.method, check_fingerprint=False)
         exists = np.array([[0 <= i + o < len(cache.stems) for o in cache.offsets] for i in range(len(cache.stems))])

@@ -36,6 +36,17 @@ BASELINES = ("nn", "linear", "ipbasic")
 """Names accepted by :func:`selfdeco_lite.baselines.make_baseline` and ``python -m selfdeco_lite evaluate
 --baseline``."""
 
+PNP_METHODS = ("epnp", "sqpnp", "magsac")
+"""Robust PnP solvers of :attr:`selfdeco_lite.pose.PoseOptions.pnp` (defined here for the command line)."""
+
+MATCHERS: dict[str, dict] = {
+    "mnn": {"ratio": None, "mutual": True, "exact_matching": True},
+    "flann-ratio": {"mutual": False, "exact_matching": False},
+}
+"""``poses --matcher``: the :class:`~selfdeco_lite.pose.PoseOptions` matching fields it sets. ``mnn`` (default):
+exact mutual nearest neighbours, no ratio test; ``flann-ratio``: the paper's FLANN matching with Lowe's ratio
+test (``--ratio``, 0.8 as in Ma et al.'s ``dataloaders/pose_estimator.py``), no mutual check."""
+
 # ----------------------------------------------------------------------------- the configuration
 
 

@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from . import keypoints as kp
+from .config import PNP_METHODS  # defined in config (torch-free, for the command line)
 from .geometry import validate_intrinsics
 
 __all__ = [
@@ -65,8 +66,6 @@ __all__ = [
 FAILURE_REASONS = ("too few matches", "too few 3-D points", "too few inliers", "degenerate")
 """Prefixes of :attr:`PoseEstimate.reason`; details (counts, values) follow a colon."""
 
-PNP_METHODS = ("epnp", "sqpnp", "magsac")
-"""Robust PnP solvers of :attr:`PoseOptions.pnp`."""
 
 RADIUS_DIVISOR = 45.0
 """Default lifting radius = long image side / this (see :attr:`PoseOptions.radius`)."""

@@ -299,3 +299,22 @@ def test_synth_textured_ceiling(tmp_path):
     assert main(["synth", str(tmp_path / "t"), "--frames", "1", "--size", "32x24", "--ceiling", "textured"]) == 0
     meta = json.loads((tmp_path / "t" / "meta.json").read_text())
     assert meta["config"]["ceiling"] == "textured"
+
+
+def test_poses_matcher_flags_reach_the_pose_options_and_the_cache(data_root, tmp_path, capsys):
+    """``--matcher flann-ratio --ratio --max-depth-spread --pnp``: the paper's matching from the command line."""
+    data = tmp_path / "data"
+    shutil.copytree(data_root, data)
+    seq = sorted(p for p in data.iterdir() if p.is_dir())[0]
+    assert main(["poses", str(seq), "--method", "sift", "--matcher", "flann-ratio", "--max-depth-spread", "0.5",
+                 "--pnp", "epnp", "--quiet"]) == 0
+    opts = pose_cache.read_pose_cache(seq, "sift").options
+    assert (opts["ratio"], opts["mutual"], opts["exact_matching"]) == (0.8, False, False)
+    assert opts["max_depth_spread"] == 0.5 and opts["pnp"] == "epnp"
+    assert main(["poses", str(seq), "--method", "sift", "--quiet"]) == 1  # other options: refused, not mixed
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(["poses", str(seq), "--method", "sift", "--overwrite", "--ratio", "0.9", "--quiet"]) == 0
+    opts = pose_cache.read_pose_cache(seq, "sift").options
+    assert (opts["ratio"], opts["mutual"], opts["exact_matching"]) == (0.9, True, True)  # mnn plus a ratio test
+    assert main(["poses", str(seq), "--matcher", "flann-ratio", "--ratio", "1.5"]) == 1
+    assert "--ratio" in capsys.readouterr().err
