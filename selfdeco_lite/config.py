@@ -89,6 +89,9 @@ class TrainConfig:
                             "fraction of the image diagonal from the nearest point, fading linearly")
     outside_bound: float | None = _f(None, "with a prior, outside the hull of the points: none = predict depth freely "
                                      "(from init_depth), a number = also a correction of the fill, up to exp(this)")
+    fresh_points: int | None = _f(None, "draw this many sparse points afresh from gt/ each time a training frame "
+                                  "is loaded, seeded per epoch and frame (Ma and Karaman's NYUv2 loader; needs "
+                                  "gt/; none: the stored sparse/ maps)")
     imagenet_weights: str | None = _f("auto", "the RGB encoder's start: auto (torchvision's ImageNet weights when "
                                       "they are downloaded, data_scripts/download_imagenet_resnet.py; otherwise "
                                       "random, said at start), a torchvision-format state dict, or none (random)")

@@ -44,7 +44,7 @@ import torch
 
 from . import io
 from .config import FILLS
-from .geometry import crop_intrinsics, relative_pose, resize_intrinsics, resize_sparse_depth
+from .geometry import crop_intrinsics, relative_pose, resize_intrinsics, resize_sparse_depth, sample_sparse
 from .utils import image_to_tensor
 
 __all__ = ["AugmentConfig", "FrameCheck", "SequenceDataset", "flip_pose", "collate"]
@@ -165,6 +165,11 @@ class SequenceDataset(torch.utils.data.Dataset):
             frame, and its prior maps per (crop window, flip) when there is no point hold-out -- so every
             item is exactly what it would be without the cache. Entries are added until the budget is
             spent, never evicted; each DataLoader worker process has its own.
+        fresh_points: draw the target's sparse input afresh each time the frame is loaded: exactly this many
+            pixels, uniformly among the valid pixels of its ``gt/`` depth in the (resized, cropped, flipped)
+            view, from a generator seeded by ``(seed, epoch, frame)`` -- Ma and Karaman's NYUv2 loader, with a
+            reproducible draw. The frames' own ``sparse/`` maps then only serve the PnP poses. Needs ``gt/``;
+            ``None`` (default): the stored ``sparse/`` maps.
 
     Each item is a dict: ``rgb`` (3,H,W) float [0,1] target, ``rgb_aug`` (3,H,W) network input,
     ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres (the network's input), ``sparse_all`` (1,H,W)
@@ -177,7 +182,8 @@ class SequenceDataset(torch.utils.data.Dataset):
                  size: tuple[int, int] | None = None, crop: tuple[int, int] | None = None,
                  pose: str | PoseReader = "pnp", pnp_method: str = "xfeat",
                  augment: AugmentConfig | None = None, with_gt: bool = False, seed: int = 0,
-                 prior: str | None = None, prior_reach: float = 0.15, cache_mb: float = 1024.0):
+                 prior: str | None = None, prior_reach: float = 0.15, cache_mb: float = 1024.0,
+                 fresh_points: int | None = None):
         if isinstance(roots, (str, Path)):
             roots = io.find_sequences(roots)
             if not roots:
@@ -199,6 +205,9 @@ class SequenceDataset(torch.utils.data.Dataset):
             if not 0 <= lo <= hi < 1:
                 raise ValueError("augment.holdout: expected a range 0 <= lo <= hi < 1 of point fractions, "
                                  f"got {augment.holdout}")
+        if fresh_points is not None and (int(fresh_points) != fresh_points or fresh_points < 1):
+            raise ValueError(f"fresh_points: expected a positive number of points or None, got {fresh_points!r}")
+        self.fresh_points = None if fresh_points is None else int(fresh_points)
         self.epoch = 0
         if pose == "gt":
             reader: PoseReader = gt_pose_reader
@@ -214,6 +223,9 @@ class SequenceDataset(torch.utils.data.Dataset):
         for k, seq in enumerate(self.sequences):
             if with_gt and not seq.has_gt:
                 raise ValueError(f"{seq.root}: with_gt=True but the sequence has no gt/ folder")
+            if self.fresh_points and not seq.has_gt:
+                raise ValueError(f"{seq.root}: fresh_points draws the sparse input from gt/, and the sequence has "
+                                 "no gt/ folder")
             self.poses.append(reader(seq, self.offsets))
             n = len(seq)
             self.items += [(k, t) for t in range(n) if all(0 <= t + o < n for o in self.offsets)]
@@ -229,9 +241,9 @@ class SequenceDataset(torch.utils.data.Dataset):
         """Read every file the samples use once; name the damaged ones and leave out the unusable samples.
 
         Reads (decodes) the RGB of every target and source frame, the sparse map of every target (and its gt
-        with ``with_gt``), as training will, at the dataset's ``size``. A sample is left out when its target's
-        sparse map has no point at all (a sensor drop-out: PnP has no 3-D point to estimate its poses from and
-        a prior nothing to fill from; the frame still serves as a source of its neighbours), and, with
+        with ``with_gt`` or ``fresh_points``), as training will, at the dataset's ``size``. A sample is left out
+        when its target's sparse map has no point at all (a sensor drop-out: PnP has no 3-D point to estimate its
+        poses from and a prior nothing to fill from; the frame still serves as a source of its neighbours), and, with
         ``skip_damaged``, when one of its files is damaged. Measured: 0.5 s for 280 frames of 270x180 on a
         busy 2-core machine; with ``keep_decoded`` that is work the first epoch then does not repeat.
 
@@ -254,7 +266,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         frames = sorted({(k, t + o) for k, t in self.items for o in (0, *self.offsets)})
         targets = sorted(set(self.items))
         jobs = [(k, t, "rgb") for k, t in frames] + [(k, t, "sparse") for k, t in targets]
-        jobs += [(k, t, "gt") for k, t in targets] if self.with_gt else []
+        jobs += [(k, t, "gt") for k, t in targets] if self.with_gt or self.fresh_points else []
         bad: set[tuple[int, int, str]] = set()
         empty: set[tuple[int, int]] = set()
         for (k, t, kind), (img, error) in zip(jobs, self._read_all(jobs, progress, threads)):
@@ -406,7 +418,7 @@ class SequenceDataset(torch.utils.data.Dataset):
             K[0, 1] = -K[0, 1]
             T = flip_pose(T)
         T = np.where(valid[:, None, None], T, np.eye(4))  # invalid poses are flagged, never used
-        sparse = self._image(k, t, geo, "sparse").astype(np.float32)
+        sparse = self._sparse(k, t, geo, index)
         held_out = rng is not None and bool(self.augment.holdout)
         sparse_in = self._holdout(sparse, rng) if held_out else sparse
         to_t = lambda a: image_to_tensor(a)[0]  # (3, H, W) float in [0, 1]
@@ -423,10 +435,20 @@ class SequenceDataset(torch.utils.data.Dataset):
             "index": index,
         }
         if self.prior is not None:
-            item["prior"] = torch.from_numpy(self._prior(k, t, geo, sparse_in, cacheable=not held_out).copy())
+            cacheable = not held_out and self.fresh_points is None
+            item["prior"] = torch.from_numpy(self._prior(k, t, geo, sparse_in, cacheable=cacheable).copy())
         if self.with_gt:
             item["gt"] = torch.from_numpy(self._image(k, t, geo, "gt"))[None].float()
         return item
+
+    def _sparse(self, k: int, t: int, geo, index: int) -> np.ndarray:
+        """The target's sparse depth in the sample's view: its ``sparse/`` map, or with ``fresh_points`` a new
+        draw of exactly that many valid ``gt/`` pixels, seeded by ``(seed, epoch, index)``."""
+        if self.fresh_points is None:
+            return self._image(k, t, geo, "sparse").astype(np.float32)
+        gt = self._image(k, t, geo, "gt").astype(np.float32)
+        n = min(self.fresh_points, int((gt > 0).sum()))  # a frame with fewer valid pixels keeps all of them
+        return sample_sparse(gt, n, np.random.default_rng((self.seed, 7919, self.epoch, index)))
 
     def _holdout(self, sparse: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Hide a random fraction (drawn from ``augment.holdout``) of the measured points; keep at least one."""

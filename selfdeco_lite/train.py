@@ -330,7 +330,8 @@ class Trainer:
         self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                                        pnp_method=cfg.pnp_method, augment=augment,
                                        with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior,
-                                       prior_reach=cfg.prior_reach, cache_mb=cfg.cache_mb)
+                                       prior_reach=cfg.prior_reach, cache_mb=cfg.cache_mb,
+                                       fresh_points=cfg.fresh_points)
         self.val_dataset = None
         if cfg.val_data:
             self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size,

@@ -318,3 +318,10 @@ def test_poses_matcher_flags_reach_the_pose_options_and_the_cache(data_root, tmp
     assert (opts["ratio"], opts["mutual"], opts["exact_matching"]) == (0.9, True, True)  # mnn plus a ratio test
     assert main(["poses", str(seq), "--matcher", "flann-ratio", "--ratio", "1.5"]) == 1
     assert "--ratio" in capsys.readouterr().err
+
+
+def test_train_with_fresh_points_from_gt(data_root, tmp_path):
+    """``--fresh-points N``: the NYUv2 training protocol's new draw per load, through the generated flag."""
+    assert main(["train", str(data_root), "--out", str(tmp_path / "run"), "--steps", "1", "--fresh-points", "60",
+                 *TINY]) == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["fresh_points"] == 60

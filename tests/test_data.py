@@ -8,6 +8,7 @@ Lambertian with a fixed light and (here) no moving object, so brightness constan
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -295,3 +296,32 @@ def test_pnp_pose_cache_is_read(pnp_root):
 def test_pnp_missing_cache_is_a_clear_error(static_root):
     with pytest.raises(FileNotFoundError, match="pose cache"):
         SequenceDataset(static_root, pose="pnp", pnp_method="orb")
+
+
+def test_fresh_points_draw_exactly_n_gt_pixels_anew_each_epoch_reproducibly(synthetic_rooms, tmp_path):
+    """Ma and Karaman's NYUv2 loader: new points every load, here seeded by (seed, epoch, frame)."""
+    from selfdeco_lite.data import AugmentConfig, SequenceDataset
+
+    kw = dict(pose="gt", with_gt=True, augment=AugmentConfig(), seed=3, prior="linear")
+    ds = SequenceDataset(synthetic_rooms, fresh_points=100, **kw)
+    a = ds[2]
+    assert int((a["sparse"] > 0).sum()) == 100 and torch.equal(a["sparse"], a["sparse_all"])
+    on = a["sparse"] > 0
+    torch.testing.assert_close(a["sparse"][on], a["gt"][on])  # the drawn depths are the gt's, in the same view
+    assert torch.equal(ds[2]["sparse"], a["sparse"]), "the same epoch and frame: the same draw"
+    ds.set_epoch(1)
+    b = ds[2]
+    assert int((b["sparse"] > 0).sum()) == 100 and not torch.equal(b["sparse"], a["sparse"])
+    again = SequenceDataset(synthetic_rooms, fresh_points=100, **kw)
+    again.set_epoch(1)
+    assert torch.equal(again[2]["sparse"], b["sparse"])
+    torch.testing.assert_close(again[2]["prior"], b["prior"])  # the fill of the same draw (to float round-off)
+    stored = SequenceDataset(synthetic_rooms, **kw)[2]["sparse"]
+    assert not torch.equal(stored, a["sparse"])
+    with pytest.raises(ValueError, match="fresh_points"):
+        SequenceDataset(synthetic_rooms, fresh_points=0, pose="gt")
+    no_gt = tmp_path / "no_gt"
+    shutil.copytree(sorted(p for p in synthetic_rooms.iterdir() if p.is_dir())[0], no_gt)
+    shutil.rmtree(no_gt / "gt")
+    with pytest.raises(ValueError, match="no gt/ folder"):
+        SequenceDataset(no_gt, fresh_points=100, pose="gt")
