@@ -369,6 +369,8 @@ class Trainer:
             self._resume()
         elif self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
+            for name in ("log.csv", "val.csv", "curves.png"):  # a fresh run's logs start empty, never appended to
+                (self.out / name).unlink(missing_ok=True)
             with io.atomic_write(self.out / "config.json") as tmp:
                 tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
 

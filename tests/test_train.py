@@ -6,6 +6,7 @@ ResNet-18 SelfDeco at width 0.125, gt poses.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -344,3 +345,16 @@ def test_a_dominating_summed_sparse_term_warns_once(tmp_path):
         warnings.simplefilter("error", train.SparseTermWarning)
         train.Trainer(load_config(None, recipe="cpu", out=str(tmp_path / "c"), lambda_d=lam,
                                   depth_reduction="mean", **kw))
+
+
+def test_a_fresh_run_in_a_used_folder_starts_its_logs_empty_and_resume_appends(data_root, tmp_path):
+    def rows(path):
+        return (tmp_path / "run" / "log.csv").read_text().strip().splitlines()[1:]
+
+    cfg = dataclasses.replace(make_cfg(data_root, tmp_path / "run", 2), log_every=1)
+    Trainer(cfg).fit()
+    assert [r.split(",")[0] for r in rows(tmp_path)] == ["1", "2"]
+    Trainer(cfg).fit()  # the same folder again, not resumed: a new run, whose log is its own
+    assert [r.split(",")[0] for r in rows(tmp_path)] == ["1", "2"]
+    Trainer(dataclasses.replace(cfg, steps=3), resume=True).fit()
+    assert [r.split(",")[0] for r in rows(tmp_path)] == ["1", "2", "3"]
