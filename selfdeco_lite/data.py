@@ -418,7 +418,7 @@ class SequenceDataset(torch.utils.data.Dataset):
             K[0, 1] = -K[0, 1]
             T = flip_pose(T)
         T = np.where(valid[:, None, None], T, np.eye(4))  # invalid poses are flagged, never used
-        sparse = self._sparse(k, t, geo, index)
+        sparse = self._sparse(k, t, geo)
         held_out = rng is not None and bool(self.augment.holdout)
         sparse_in = self._holdout(sparse, rng) if held_out else sparse
         to_t = lambda a: image_to_tensor(a)[0]  # (3, H, W) float in [0, 1]
@@ -441,14 +441,15 @@ class SequenceDataset(torch.utils.data.Dataset):
             item["gt"] = torch.from_numpy(self._image(k, t, geo, "gt"))[None].float()
         return item
 
-    def _sparse(self, k: int, t: int, geo, index: int) -> np.ndarray:
+    def _sparse(self, k: int, t: int, geo) -> np.ndarray:
         """The target's sparse depth in the sample's view: its ``sparse/`` map, or with ``fresh_points`` a new
-        draw of exactly that many valid ``gt/`` pixels, seeded by ``(seed, epoch, index)``."""
+        draw of exactly that many valid ``gt/`` pixels, seeded by ``(seed, epoch, sequence, frame)`` (the frame's
+        identity, not its sample index, so leaving out other samples never changes its draws)."""
         if self.fresh_points is None:
             return self._image(k, t, geo, "sparse").astype(np.float32)
         gt = self._image(k, t, geo, "gt").astype(np.float32)
         n = min(self.fresh_points, int((gt > 0).sum()))  # a frame with fewer valid pixels keeps all of them
-        return sample_sparse(gt, n, np.random.default_rng((self.seed, 7919, self.epoch, index)))
+        return sample_sparse(gt, n, np.random.default_rng((self.seed, 7919, self.epoch, k, t)))
 
     def _holdout(self, sparse: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Hide a random fraction (drawn from ``augment.holdout``) of the measured points; keep at least one."""
