@@ -21,6 +21,13 @@ measured pixel of their column). Each region's RMSE is divided by the **best** c
 region (nearest, linear, IP-Basic), and, where the run ``no-photo`` is in the table, by its RMSE too. Seeds give
 mean +- standard deviation. Finished runs are kept (``OUT/<run>_s<seed>/result.json``) and reused, so an
 interrupted benchmark continues where it stopped; ``--fresh`` retrains.
+
+Every run is also scored on the frames it trained on (``fit_*`` keys, a second table): training never reads their
+gt, so this measures what the self-supervised objective taught the network about those very frames, next to what
+carries over to frames it never saw. ``--train-on val`` trains on ``VAL``'s own frames instead (again without
+reading their gt) and scores on them: self-supervised fitting of the very video to be completed, which a
+self-supervised method allows and a supervised one does not. It is a different protocol from the held-out one,
+and its rows are named ``<run>@val``.
 """
 
 from __future__ import annotations
@@ -62,7 +69,8 @@ REGION_KEYS = (("all", "rmse"), ("far", "rmse_far"), ("beyond", "rmse_beyond"))
 
 
 def prepare(args: argparse.Namespace, offsets: set[int]) -> tuple[Path, Path]:
-    """The training and validation folders of ``--pattern``, resampled once; the training folders' pose cache."""
+    """The training and validation folders of ``--pattern``, resampled once; the pose cache of the folders that
+    will be trained on (``--train-on``)."""
     from selfdeco_lite.pose_cache import precompute_poses
 
     if args.pattern == "given":
@@ -77,28 +85,41 @@ def prepare(args: argparse.Namespace, offsets: set[int]) -> tuple[Path, Path]:
         for src, dst in ((args.data, train_dir), (args.val_data, val_dir)):
             if not dst.is_dir():
                 sparsify.sparsify_dataset(src, dst, pattern=args.pattern, seed=args.seed_data, **kw)
-    precompute_poses(train_dir, offsets=sorted(offsets), progress=False)
+    precompute_poses(val_dir if args.train_on == "val" else train_dir, offsets=sorted(offsets), progress=False)
     return train_dir, val_dir
 
 
+def run_name(name: str, args: argparse.Namespace) -> str:
+    """The run's name in tables and folders: ``<run>@val`` when it trains on the validation frames."""
+    return name + ("@val" if args.train_on == "val" else "")
+
+
 def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argparse.Namespace, extra: dict) -> dict:
-    """Train one run for one seed (or reuse its result) and score it per region."""
-    out = args.out / f"{args.pattern}_{name}{args.tag}_s{seed}"
+    """Train one run for one seed (or reuse its result) and score it per region, on ``VAL`` and on the frames it
+    trained on (``fit_*``; a result written before those keys existed gets them from its checkpoint)."""
+    label = run_name(name, args)
+    out = args.out / f"{args.pattern}_{label}{args.tag}_s{seed}"
     done = out / "result.json"
+    fit_dir = val_dir if args.train_on == "val" else train_dir
     if done.is_file() and not args.fresh:
-        return json.loads(done.read_text())
-    overrides = {**RUNS[name], **extra}
-    cfg = train.load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None],
-                            data=str(train_dir), out=str(out), time_limit=args.budget, steps=10**9,
-                            checkpoint_every=10**9, progress=False, seed=seed, **overrides)
-    tr = train.Trainer(cfg)
-    t0 = time.perf_counter()
-    tr.fit()
-    seconds = time.perf_counter() - t0
-    res = {"run": name, "seed": seed, "steps": tr.step, "images_per_s": tr.step * cfg.batch_size / seconds,
-           **evaluate.evaluate_regions({"run": ModelPredictor(out / "checkpoint.pt")}, val_dir, args.far)["run"]}
-    with io.atomic_write(done) as tmp:
-        tmp.write_text(json.dumps(res, indent=1))
+        res = json.loads(done.read_text())
+    else:
+        overrides = {**RUNS[name], **extra}
+        cfg = train.load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None],
+                                data=str(fit_dir), out=str(out), time_limit=args.budget, steps=10**9,
+                                checkpoint_every=10**9, progress=False, seed=seed, **overrides)
+        tr = train.Trainer(cfg)
+        t0 = time.perf_counter()
+        tr.fit()
+        seconds = time.perf_counter() - t0
+        res = {"run": label, "seed": seed, "steps": tr.step, "images_per_s": tr.step * cfg.batch_size / seconds,
+               **evaluate.evaluate_regions({"run": ModelPredictor(out / "checkpoint.pt")}, val_dir, args.far)["run"]}
+    if "fit_rmse" not in res:
+        fit = (res if fit_dir == val_dir else
+               evaluate.evaluate_regions({"run": ModelPredictor(out / "checkpoint.pt")}, fit_dir, args.far)["run"])
+        res.update({f"fit_{k}": v for k, v in fit.items() if k in dict(REGION_KEYS).values() or k == "images"})
+        with io.atomic_write(done) as tmp:
+            tmp.write_text(json.dumps(res, indent=1))
     return res
 
 
@@ -121,11 +142,12 @@ def figure(checkpoint: Path, val_dir: Path, path: Path) -> None:
     viz.save_figure(viz.mark_sensor_top(errors, f.sparse), path.with_name(path.stem + "_error.png"))
 
 
-def summarise(results: list[dict], fills: dict[str, dict]) -> list[dict]:
-    """One row per run: mean +- std over seeds per region, the ratio to the best fill and to ``no-photo``."""
+def summarise(results: list[dict], fills: dict[str, dict], prefix: str = "") -> list[dict]:
+    """One row per run: mean +- std over seeds per region, the ratio to the best fill and to ``no-photo``
+    (``prefix="fit_"``: the scores on the frames each run trained on, against the fills there)."""
     best = {key: min(f[key] for f in fills.values()) for _, key in REGION_KEYS}
     runs = list(dict.fromkeys(r["run"] for r in results))
-    mean = {run: {key: float(np.mean([r[key] for r in results if r["run"] == run])) for _, key in REGION_KEYS}
+    mean = {run: {key: float(np.mean([r[prefix + key] for r in results if r["run"] == run])) for _, key in REGION_KEYS}
             for run in runs}
     rows = []
     for name, f in fills.items():
@@ -137,13 +159,14 @@ def summarise(results: list[dict], fills: dict[str, dict]) -> list[dict]:
         row = {"method": run, "seeds": len(rs), "steps": int(np.mean([r["steps"] for r in rs])),
                "img/s": f"{np.mean([r['images_per_s'] for r in rs]):.2f}"}
         for reg, key in REGION_KEYS:
-            v = np.array([r[key] for r in rs])
+            v = np.array([r[prefix + key] for r in rs])
             row[f"{reg} rmse"] = f"{v.mean():.3f} +- {v.std():.3f}" if len(v) > 1 else f"{v.mean():.3f}"
         for reg, key in REGION_KEYS:
             row[f"{reg} / best fill"] = f"{mean[run][key] / best[key]:.3f}"
-        if "no-photo" in mean:
+        ablation = "no-photo" + run[len(run.split("@")[0]):]  # the ablation trained on the same frames
+        if ablation in mean:
             for reg, key in REGION_KEYS:
-                row[f"{reg} / no-photo"] = f"{mean[run][key] / mean['no-photo'][key]:.3f}"
+                row[f"{reg} / no-photo"] = f"{mean[run][key] / mean[ablation][key]:.3f}"
         rows.append(row)
     return rows
 
@@ -168,6 +191,9 @@ def main() -> None:
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                     help="extra TrainConfig overrides for every run, JSON values, sizes (H, W) "
                          "(e.g. lambda_p=0 crop=[96,128])")
+    ap.add_argument("--train-on", choices=("train", "val"), default="train",
+                    help="train on --data (default) or on the --val-data frames themselves, without their gt "
+                         "(self-supervised fitting of the video to be completed; rows <run>@val)")
     ap.add_argument("--tag", default="", help="suffix of the run folders")
     ap.add_argument("--fresh", action="store_true", help="retrain runs that have a result already")
     ap.add_argument("--threads", type=int, default=2)
@@ -178,23 +204,32 @@ def main() -> None:
     offsets = {o for run in args.runs for o in {**RUNS[run], **extra}.get("offsets", train.CPU_RECIPE["offsets"])}
     train_dir, val_dir = prepare(args, offsets)
 
-    fills = evaluate.evaluate_regions({name: evaluate.make_predictor(baseline=b, max_depth=10.0)
-                                       for name, b in FILLS.items()}, val_dir, args.far)
+    make_fills = lambda d: evaluate.evaluate_regions({name: evaluate.make_predictor(baseline=b, max_depth=10.0)  # noqa: E731
+                                                      for name, b in FILLS.items()}, d, args.far)
+    fills = make_fills(val_dir)
+    fit_fills = fills if args.train_on == "val" else make_fills(train_dir)
     results = []
     for run in args.runs:
         for seed in args.seeds:
             results.append(run_once(run, seed, train_dir, val_dir, args, extra))
             print(json.dumps(results[-1]), flush=True)
-        figure(args.out / f"{args.pattern}_{run}{args.tag}_s{args.seeds[0]}" / "checkpoint.pt", val_dir,
-               args.out / f"{args.pattern}_{run}{args.tag}_val_frame.png")
-    rows = summarise(results, fills)
-    with io.atomic_write(args.out / f"results_{args.pattern}{args.tag}.json") as tmp:
-        tmp.write_text(json.dumps({"fills": fills, "runs": results, "table": rows, "budget_s": args.budget,
-                                   "pattern": args.pattern, "threads": args.threads}, indent=1))
+        label = run_name(run, args)
+        figure(args.out / f"{args.pattern}_{label}{args.tag}_s{args.seeds[0]}" / "checkpoint.pt", val_dir,
+               args.out / f"{args.pattern}_{label}{args.tag}_val_frame.png")
+    rows, fit_rows = summarise(results, fills), summarise(results, fit_fills, "fit_")
+    suffix = args.tag + ("_on-val" if args.train_on == "val" else "")
+    with io.atomic_write(args.out / f"results_{args.pattern}{suffix}.json") as tmp:
+        tmp.write_text(json.dumps({"fills": fills, "fit_fills": fit_fills, "runs": results, "table": rows,
+                                   "fit_table": fit_rows, "budget_s": args.budget, "pattern": args.pattern,
+                                   "train_on": args.train_on, "threads": args.threads}, indent=1))
     print(f"\n{val_dir}: pattern {args.pattern}, {args.budget:.0f} s of CPU training per run and seed, "
           f"{args.threads} threads, seeds {args.seeds} (RMSE in metres, mean over images; far: > {args.far:g} px "
           "from every sparse point; beyond: above the top sparse point of the column)\n")
     print(markdown_table(rows))
+    if args.train_on == "train":
+        print(f"\nThe same runs on the frames they trained on ({train_dir}; training never reads their gt), "
+              "against the fills there:\n")
+        print(markdown_table(fit_rows))
 
 
 if __name__ == "__main__":

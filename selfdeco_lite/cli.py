@@ -359,14 +359,18 @@ def _run_train(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- predict
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:
-    """predict --checkpoint C --rgb IMG --sparse PNG --out PNG"""
+    """predict --checkpoint C (--rgb IMG --sparse PNG | --data DATA) --out PNG|DIR"""
     p = sub.add_parser("predict", help=SUMMARIES["predict"],
                        description="Run a trained checkpoint on one RGB image and its sparse depth PNG "
-                                   "(uint16, m x 256) and write the dense depth as a PNG in the same encoding.")
+                                   "(uint16, m x 256) and write the dense depth as a PNG in the same encoding; "
+                                   "with --data, on every frame of the sequence folders at or below DATA, one PNG "
+                                   "per frame under OUT/<sequence>/ (e.g. after training on that very video: "
+                                   "self-supervision needs no gt).")
     p.add_argument("--checkpoint", type=Path, required=True, help="RUN/checkpoint.pt")
-    p.add_argument("--rgb", type=Path, required=True, help="colour image")
-    p.add_argument("--sparse", type=Path, required=True, help="sparse depth PNG, same size")
-    p.add_argument("--out", type=Path, required=True, help="output depth PNG")
+    p.add_argument("--rgb", type=Path, help="colour image (with --sparse)")
+    p.add_argument("--sparse", type=Path, help="sparse depth PNG, same size")
+    p.add_argument("--data", type=Path, help="sequence folders to complete, frame by frame (instead of --rgb/--sparse)")
+    p.add_argument("--out", type=Path, required=True, help="output depth PNG; with --data, a folder")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.set_defaults(func=_run_predict)
 
@@ -375,13 +379,46 @@ def _run_predict(args: argparse.Namespace) -> int:
     from . import io
     from .predict import ModelPredictor
 
+    one_frame = args.rgb is not None or args.sparse is not None
+    if (args.data is not None and one_frame) or (args.data is None and (args.rgb is None or args.sparse is None)):
+        raise ValueError("predict: give either --rgb and --sparse (one frame) or --data (sequence folders)")
+    predictor = ModelPredictor(args.checkpoint, args.device)
+    if args.data is not None:
+        return _predict_folders(predictor, args.data, args.out)
     rgb = io.read_rgb(args.rgb)
     sparse = io.read_depth_png(args.sparse)
     if sparse.shape != rgb.shape[:2]:
         raise ValueError(f"--sparse is {sparse.shape[1]}x{sparse.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}")
-    depth = ModelPredictor(args.checkpoint, args.device)(rgb, sparse)
+    depth = predictor(rgb, sparse)
     io.write_depth_png(args.out, depth.clip(0, io.MAX_DEPTH_PNG))
     print(f"wrote {args.out} ({depth.shape[1]}x{depth.shape[0]}, depth {depth.min():.2f}-{depth.max():.2f} m)")
+    return EXIT_OK
+
+
+def _predict_folders(predictor, data: Path, out: Path) -> int:
+    """Complete every frame of the sequence folders at or below ``data``: ``out/<sequence relative to data>/<stem>.png``
+    (uint16, m x 256), each written atomically, so an interrupted run leaves only whole files."""
+    from . import io
+    from .utils import progress_bar
+
+    seqs = io.find_sequences(data)
+    if not seqs:
+        raise ValueError(f"--data {data}: no sequence folders (folders with intrinsics.txt and rgb/) at or below it")
+    out_r = out.resolve()
+    for seq in seqs:
+        if out_r == seq.resolve() or seq.resolve() in out_r.parents:
+            raise ValueError(f"--out {out} is inside the input sequence {seq}; choose a folder outside the data")
+    n = 0
+    for path in seqs:
+        seq = io.read_sequence(path)
+        rel = path.relative_to(data) if path != data else Path(path.name)
+        (out / rel).mkdir(parents=True, exist_ok=True)
+        for i in progress_bar(range(len(seq)), desc=str(rel)):
+            f = seq.frame(i)
+            depth = predictor(f.rgb, f.sparse, seq.K)
+            io.write_depth_png(out / rel / f"{f.stem}.png", depth.clip(0, io.MAX_DEPTH_PNG))
+            n += 1
+    print(f"wrote {n} depth PNGs of {len(seqs)} sequence(s) under {out}")
     return EXIT_OK
 
 

@@ -110,6 +110,45 @@ def test_predict_rejects_mismatched_inputs(run, data_root, tmp_path, capsys):
     assert code == 1 and "not found" in capsys.readouterr().err
 
 
+def test_predict_data_completes_every_frame_as_the_single_frame_command_does(run, data_root, tmp_path, capsys):
+    out = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data_root), "--out",
+                 str(out)]) == 0
+    seqs = io.find_sequences(data_root)
+    n = sum(len(io.read_sequence(s)) for s in seqs)
+    assert f"wrote {n} depth PNGs of {len(seqs)} sequence(s)" in capsys.readouterr().out
+    for s in seqs:
+        stems = io.read_sequence(s).stems
+        assert sorted(p.stem for p in (out / s.name).iterdir()) == stems
+    one = tmp_path / "one.png"  # frame 3 of the second sequence, through the one-frame command
+    seq = seqs[1]
+    assert main(["predict", "--checkpoint", str(run / "checkpoint.pt"), "--rgb", str(seq / "rgb" / "000003.png"),
+                 "--sparse", str(seq / "sparse" / "000003.png"), "--out", str(one)]) == 0
+    assert (out / seq.name / "000003.png").read_bytes() == one.read_bytes()
+    # one sequence folder as DATA: its frames go to OUT/<its name>/
+    assert main(["predict", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(seq), "--out",
+                 str(tmp_path / "single")]) == 0
+    assert (tmp_path / "single" / seq.name / "000003.png").read_bytes() == one.read_bytes()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--data", "DATA", "--rgb", "x.png"], "either"),
+    (["--rgb", "x.png"], "either"),
+    (["--data", "EMPTY"], "no sequence folders"),
+    (["--data", "DATA", "--out", "INSIDE"], "inside the input sequence"),
+])
+def test_predict_data_rejects_ambiguous_or_unsafe_requests(run, data_root, tmp_path, capsys, extra, message):
+    (tmp_path / "empty").mkdir()
+    subst = {"DATA": str(data_root), "EMPTY": str(tmp_path / "empty"), "INSIDE": str(data_root / "seq_000" / "pred")}
+    extra = [subst.get(a, a) for a in extra]
+    args = ["predict", "--checkpoint", str(run / "checkpoint.pt"), *extra]
+    if "--out" not in extra:
+        args += ["--out", str(tmp_path / "p")]
+    assert main(args) == 1
+    assert message in capsys.readouterr().err
+    assert not (data_root / "seq_000" / "pred").exists()
+
+
 @pytest.mark.parametrize("source", ["checkpoint", "baseline"])
 def test_evaluate_prints_a_table_and_writes_json(run, data_root, tmp_path, capsys, source):
     args = ["--checkpoint", str(run / "checkpoint.pt")] if source == "checkpoint" else ["--baseline", "nn"]
