@@ -5,7 +5,7 @@ Commands:
     demo        the main job on the embedded synthetic default (figures + metrics under runs/demo)
     poses       estimate and cache PnP-RANSAC poses between neighbouring frames (for training)
     train       train SelfDeco (self-supervised), a Ma et al. 2019-style or a supervised baseline
-    predict     complete one sparse depth map with a trained checkpoint
+    predict     complete sparse depth with a trained checkpoint: one map, or every frame of sequence folders
     evaluate    depth metrics of a model or a classical baseline (folder, NYUv2 or KITTI protocol)
     pretrained  rebuild a shipped model (synthetic rooms or real frames) and its model card
     sparsify    re-make the sparse depth of sequence folders from their gt (virtual LiDAR or uniform samples)
@@ -40,7 +40,7 @@ SUMMARIES = {
     "demo": "run the main job on the synthetic default",
     "poses": "pre-compute relative poses (keypoints + PnP-RANSAC on sparse depth) for training",
     "train": "train a depth-completion network (self-supervised by default)",
-    "predict": "complete one sparse depth map with a trained model",
+    "predict": "complete sparse depth with a trained model: one map or every frame of sequence folders",
     "evaluate": "evaluate a checkpoint or a classical baseline (folder, NYUv2 or KITTI protocol)",
     "pretrained": "rebuild a shipped model (synthetic rooms or real frames) and its model card",
     "sparsify": "re-make the sparse depth of sequence folders from their gt",
