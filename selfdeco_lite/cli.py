@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -395,7 +396,7 @@ def _run_predict(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _predict_folders(predictor, data: Path, out: Path) -> int:
+def _predict_folders(predictor: Callable, data: Path, out: Path) -> int:
     """Complete every frame of the sequence folders at or below ``data``: ``out/<sequence relative to data>/<stem>.png``
     (uint16, m x 256), each written atomically, so an interrupted run leaves only whole files."""
     from . import io
@@ -415,7 +416,10 @@ def _predict_folders(predictor, data: Path, out: Path) -> int:
         (out / rel).mkdir(parents=True, exist_ok=True)
         for i in progress_bar(range(len(seq)), desc=str(rel)):
             f = seq.frame(i)
-            depth = predictor(f.rgb, f.sparse, seq.K)
+            try:
+                depth = predictor(f.rgb, f.sparse, seq.K)
+            except ValueError as e:  # e.g. a frame without any sparse point: say which frame
+                raise ValueError(f"{path} frame {f.stem}: {e}") from e
             io.write_depth_png(out / rel / f"{f.stem}.png", depth.clip(0, io.MAX_DEPTH_PNG))
             n += 1
     print(f"wrote {n} depth PNGs of {len(seqs)} sequence(s) under {out}")

@@ -131,6 +131,17 @@ def test_predict_data_completes_every_frame_as_the_single_frame_command_does(run
     assert (tmp_path / "single" / seq.name / "000003.png").read_bytes() == one.read_bytes()
 
 
+def test_predict_data_names_the_frame_it_cannot_complete(run, data_root, tmp_path, capsys):
+    data = tmp_path / "data"
+    shutil.copytree(data_root / "seq_000", data / "seq_000")
+    io.write_depth_png(data / "seq_000" / "sparse" / "000001.png", np.zeros((48, 64), np.float32))  # no points
+    assert main(["predict", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--out",
+                 str(tmp_path / "pred")]) == 1
+    err = capsys.readouterr().err
+    assert "frame 000001" in err and "measurement" in err
+    assert (tmp_path / "pred" / "seq_000" / "000000.png").is_file()  # the frames before it were written whole
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--data", "DATA", "--rgb", "x.png"], "either"),
     (["--rgb", "x.png"], "either"),
