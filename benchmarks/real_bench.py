@@ -163,7 +163,7 @@ def summarise(results: list[dict], fills: dict[str, dict], prefix: str = "") -> 
             row[f"{reg} rmse"] = f"{v.mean():.3f} +- {v.std():.3f}" if len(v) > 1 else f"{v.mean():.3f}"
         for reg, key in REGION_KEYS:
             row[f"{reg} / best fill"] = f"{mean[run][key] / best[key]:.3f}"
-        ablation = "no-photo" + run[len(run.split("@")[0]):]  # the ablation trained on the same frames
+        ablation = "no-photo@val" if run.endswith("@val") else "no-photo"  # trained on the same frames
         if ablation in mean:
             for reg, key in REGION_KEYS:
                 row[f"{reg} / no-photo"] = f"{mean[run][key] / mean[ablation][key]:.3f}"
@@ -204,8 +204,10 @@ def main() -> None:
     offsets = {o for run in args.runs for o in {**RUNS[run], **extra}.get("offsets", train.CPU_RECIPE["offsets"])}
     train_dir, val_dir = prepare(args, offsets)
 
-    make_fills = lambda d: evaluate.evaluate_regions({name: evaluate.make_predictor(baseline=b, max_depth=10.0)  # noqa: E731
-                                                      for name, b in FILLS.items()}, d, args.far)
+    def make_fills(folder: Path) -> dict[str, dict]:
+        return evaluate.evaluate_regions({name: evaluate.make_predictor(baseline=b, max_depth=10.0)
+                                          for name, b in FILLS.items()}, folder, args.far)
+
     fills = make_fills(val_dir)
     fit_fills = fills if args.train_on == "val" else make_fills(train_dir)
     results = []
