@@ -18,8 +18,9 @@ Every run trains self-supervised (PnP poses, no gt) with the CPU recipe plus the
 ``--budget`` seconds per seed, then is scored on ``VAL`` in three regions (metres, means over images): every gt
 pixel, pixels farther than ``--far`` px from every sparse point, and pixels **beyond the sensor** (above the top
 measured pixel of their column). Each region's RMSE is divided by the **best** classical fill's RMSE in that
-region (nearest, linear, IP-Basic), and, where the run ``no-photo`` is in the table, by its RMSE too. Seeds give
-mean +- standard deviation. Finished runs are kept (``OUT/<run>_s<seed>/result.json``) and reused, so an
+region (nearest, linear, IP-Basic), and by its lambda_p = 0 ablation's where that was run (``<run>-no-photo`` when it
+is in the table, else ``no-photo``). Seeds give mean
++- standard deviation. Finished runs are kept (``OUT/<run>_s<seed>/result.json``) and reused, so an
 interrupted benchmark continues where it stopped; ``--fresh`` retrains.
 
 Every run is also scored on the frames it trained on (``fit_*`` keys, a second table): training never reads their
@@ -55,6 +56,8 @@ RUNS: dict[str, dict] = {
     "offsets-1-3": {"offsets": (-3, -1, 1, 3)},
     "reference-poses": {"pose": "gt"},
     "holdout": {"holdout": (0.1, 0.4), "lambda_d": 1e-2},
+    "holdout-top": {"holdout_top": (0.0, 0.6)},
+    "holdout-top-no-photo": {"holdout_top": (0.0, 0.6), "lambda_p": 0.0},
     "lambda-d-3e-2": {"lambda_d": 3e-2},
     "nearest-prior": {"prior": "nearest"},
     "no-full-res": {"full_res": False},
@@ -142,6 +145,14 @@ def figure(checkpoint: Path, val_dir: Path, path: Path) -> None:
     viz.save_figure(viz.mark_sensor_top(errors, f.sparse), path.with_name(path.stem + "_error.png"))
 
 
+def ablation_of(run: str, runs) -> str | None:
+    """The lambda_p = 0 ablation a row is divided by: the run's own (``<run>-no-photo``, the same overrides
+    without the photometric term) when it was run, else ``no-photo``; trained on the same frames (``@val``)."""
+    base, at = (run[:-4], "@val") if run.endswith("@val") else (run, "")
+    own, plain = f"{base}-no-photo{at}", f"no-photo{at}"
+    return own if own in runs else plain if plain in runs else None
+
+
 def summarise(results: list[dict], fills: dict[str, dict], prefix: str = "") -> list[dict]:
     """One row per run: mean +- std over seeds per region, the ratio to the best fill and to ``no-photo``
     (``prefix="fit_"``: the scores on the frames each run trained on, against the fills there)."""
@@ -163,8 +174,8 @@ def summarise(results: list[dict], fills: dict[str, dict], prefix: str = "") -> 
             row[f"{reg} rmse"] = f"{v.mean():.3f} +- {v.std():.3f}" if len(v) > 1 else f"{v.mean():.3f}"
         for reg, key in REGION_KEYS:
             row[f"{reg} / best fill"] = f"{mean[run][key] / best[key]:.3f}"
-        ablation = "no-photo@val" if run.endswith("@val") else "no-photo"  # trained on the same frames
-        if ablation in mean:
+        ablation = ablation_of(run, mean)
+        if ablation is not None:
             for reg, key in REGION_KEYS:
                 row[f"{reg} / no-photo"] = f"{mean[run][key] / mean[ablation][key]:.3f}"
         rows.append(row)

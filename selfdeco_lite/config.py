@@ -115,9 +115,13 @@ class TrainConfig:
     pose: str = _f("pnp", "relative poses: the cached PnP poses (python -m selfdeco_lite poses DATA) or poses.txt",
                    choices=("pnp", "gt"))
     pnp_method: str = _f("xfeat", "keypoint method of the PnP pose cache", aliases=("--method",))
-    augment: bool = _f(True, "flips, crops (with --crop), colour jitter and point hold-out (with --holdout)")
+    augment: bool = _f(True, "flips, crops (with --crop), colour jitter and point hold-out (with --holdout, "
+                          "--holdout-top)")
     holdout: tuple[float, float] | None = _f(None, "beyond the paper: hide a random fraction in [LO, HI] of the "
                                              "sparse points from the input; the depth loss still sees them (none: off)")
+    holdout_top: tuple[float, float] | None = _f(None, "beyond the paper: hide every sparse point above a random "
+                                                 "row, a fraction in [LO, HI] of the way from the top point to the "
+                                                 "bottom one; the depth loss still sees them (none: off)")
     batch_size: int = _f(16, "batch size per process")
     steps: int | None = _f(None, "total optimiser steps (overrides --epochs)", group="length")
     epochs: int = _f(30, "total epochs", group="length")
@@ -176,6 +180,8 @@ class TrainConfig:
                              f"{self.outside_bound}")
         if self.holdout is not None and not 0 <= self.holdout[0] <= self.holdout[1] < 1:
             raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
+        if self.holdout_top is not None and not 0 <= self.holdout_top[0] <= self.holdout_top[1] < 1:
+            raise ValueError(f"holdout_top: expected fractions 0 <= LO <= HI < 1, got {self.holdout_top}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads: expected a positive number of CPU threads or none, got {self.threads}")
         if not self.cache_mb >= 0:
@@ -188,7 +194,7 @@ class TrainConfig:
 
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
                         lr_halve_every=400, prior="linear", outside_bound=1.0, prior_reach=0.0, holdout=None,
-                        lambda_d=1e-3, offsets=(-1, 1), log_every=10, imagenet_weights=None)
+                        holdout_top=None, lambda_d=1e-3, offsets=(-1, 1), log_every=10, imagenet_weights=None)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
@@ -234,7 +240,7 @@ def resolve_recipe(recipe: str, device: str = "auto") -> str:
     return "paper" if cuda else "cpu"
 
 
-_TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout")
+_TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout", "holdout_top")
 
 CONFIG_VERSION = 2
 """The conventions a stored config follows (sizes are (H, W)); a config of any other version is refused."""

@@ -65,7 +65,10 @@ class AugmentConfig:
     (beyond the paper; 0 or ``None`` switches it off) hides a random fraction drawn from that range of
     the sparse points from the network's input; the losses still see every point (``sparse_all``), so
     the hidden ones teach the network to interpolate -- a label-free signal, since the sparse depth is
-    the sensor's own input.
+    the sensor's own input. ``holdout_top=(0.0, 0.6)`` (beyond the paper) hides every point above a random
+    row ``v_cut = v_min + f (v_max - v_min)``, ``f`` drawn from that range, ``v_min`` / ``v_max`` the rows of
+    the sample's top and bottom points: the network must extrapolate the hidden top of the scan from the
+    image and the points below it, which is what it does beyond the sensor's top beam at test time.
     """
 
     flip: bool = True
@@ -75,6 +78,7 @@ class AugmentConfig:
     saturation: float = 0.2
     hue: float = 0.05
     holdout: tuple[float, float] | None = None
+    holdout_top: tuple[float, float] | None = None
 
 
 @dataclass
@@ -214,6 +218,11 @@ class SequenceDataset(torch.utils.data.Dataset):
             if not 0 <= lo <= hi < 1:
                 raise ValueError("augment.holdout: expected a range 0 <= lo <= hi < 1 of point fractions, "
                                  f"got {augment.holdout}")
+        if augment is not None and augment.holdout_top:
+            lo, hi = augment.holdout_top
+            if not 0 <= lo <= hi < 1:
+                raise ValueError("augment.holdout_top: expected a range 0 <= lo <= hi < 1 of the points' row "
+                                 f"extent, got {augment.holdout_top}")
         if fresh_points is not None and (int(fresh_points) != fresh_points or fresh_points < 1):
             raise ValueError(f"fresh_points: expected a positive number of points or None, got {fresh_points!r}")
         self.fresh_points = None if fresh_points is None else int(fresh_points)
@@ -448,7 +457,7 @@ class SequenceDataset(torch.utils.data.Dataset):
             T = flip_pose(T)
         T = np.where(valid[:, None, None], T, np.eye(4))  # invalid poses are flagged, never used
         sparse = self._sparse(k, t, geo)
-        held_out = rng is not None and bool(self.augment.holdout)
+        held_out = rng is not None and bool(self.augment.holdout or self.augment.holdout_top)
         sparse_in = self._holdout(sparse, rng) if held_out else sparse
         to_t = lambda a: image_to_tensor(a)[0]  # (3, H, W) float in [0, 1]
         rgb_t = to_t(rgb)
@@ -483,14 +492,22 @@ class SequenceDataset(torch.utils.data.Dataset):
         return sample_sparse(gt, n, np.random.default_rng((self.seed, 7919, self.epoch, k, t)))
 
     def _holdout(self, sparse: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Hide a random fraction (drawn from ``augment.holdout``) of the measured points; keep at least one."""
-        lo, hi = self.augment.holdout
-        v, u = np.nonzero(sparse)
-        n_hide = min(len(u) - 1, int(round(float(rng.uniform(lo, hi)) * len(u))))
+        """Hide the points above a random row (``augment.holdout_top``), then a random fraction (drawn from
+        ``augment.holdout``) of the rest; keep at least one point (the bottom row's, for the first)."""
         out = sparse.copy()
-        if n_hide > 0:
-            hide = rng.choice(len(u), size=n_hide, replace=False)
-            out[v[hide], u[hide]] = 0
+        if self.augment.holdout_top:
+            lo, hi = self.augment.holdout_top
+            rows = np.nonzero((out > 0).any(axis=1))[0]
+            if len(rows):
+                v_cut = rows[0] + float(rng.uniform(lo, hi)) * (rows[-1] - rows[0])
+                out[:min(int(np.ceil(v_cut)), rows[-1])] = 0  # rows v < v_cut; the bottom row always stays
+        if self.augment.holdout:
+            lo, hi = self.augment.holdout
+            v, u = np.nonzero(out)
+            n_hide = min(len(u) - 1, int(round(float(rng.uniform(lo, hi)) * len(u))))
+            if n_hide > 0:
+                hide = rng.choice(len(u), size=n_hide, replace=False)
+                out[v[hide], u[hide]] = 0
         return out
 
     def _jitter(self, img: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:

@@ -258,6 +258,36 @@ def test_holdout_hides_a_fraction_of_points_from_the_input_only(data_root):
         SequenceDataset(data_root, pose="gt", augment=AugmentConfig(holdout=(0.5, 1.0)))
 
 
+def test_holdout_top_hides_every_point_above_a_row_from_the_input_only(data_root):
+    aug = AugmentConfig(flip=False, crop=False, brightness=0, contrast=0, saturation=0, hue=0, holdout_top=(0.3, 0.6))
+    ds = SequenceDataset(data_root, pose="gt", augment=aug, prior="linear", seed=5)
+    for index in range(len(ds)):
+        item = ds[index]
+        s_in, s_all = item["sparse"][0], item["sparse_all"][0]
+        rows_all = torch.nonzero((s_all > 0).any(1))[:, 0]
+        rows_in = torch.nonzero((s_in > 0).any(1))[:, 0]
+        top, bottom = int(rows_all[0]), int(rows_all[-1])
+        kept_top = int(rows_in[0])
+        # the cut row lies in [top + 0.3 (bottom - top), top + 0.6 (bottom - top)]; every row below it is intact
+        assert top + 0.3 * (bottom - top) - 1 <= kept_top
+        assert torch.equal(s_in[kept_top:], s_all[kept_top:]) and not (s_in[:kept_top] > 0).any()
+        assert torch.equal(s_in[kept_top], s_all[kept_top]) and int(rows_in[-1]) == bottom
+        torch.testing.assert_close(item["prior"], torch.from_numpy(prior_maps(s_in.numpy())))
+    with pytest.raises(ValueError, match="holdout_top"):
+        SequenceDataset(data_root, pose="gt", augment=AugmentConfig(holdout_top=(0.2, 1.0)))
+    with pytest.raises(ValueError, match="holdout_top"):
+        train.TrainConfig(data=str(data_root), holdout_top=(0.7, 0.2)).validate()
+
+
+def test_holdout_top_keeps_the_bottom_row_when_the_cut_reaches_it():
+    ds = SequenceDataset.__new__(SequenceDataset)
+    ds.augment = AugmentConfig(holdout_top=(0.99, 0.99))
+    sparse = np.zeros((10, 8), np.float32)
+    sparse[2, 1], sparse[9, 3], sparse[9, 5] = 1.0, 2.0, 3.0
+    out = ds._holdout(sparse, np.random.default_rng(0))
+    assert out[2, 1] == 0 and out[9, 3] == 2.0 and out[9, 5] == 3.0 and sparse[2, 1] == 1.0
+
+
 def test_brightness_jitter_is_a_factor(data_root):
     aug = AugmentConfig(flip=False, crop=False, brightness=0.2, contrast=0, saturation=0, hue=0)
     ds = SequenceDataset(data_root, pose="gt", augment=aug)
