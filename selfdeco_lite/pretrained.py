@@ -67,11 +67,13 @@ REAL_RECIPE: dict = {
     "source": "hololens_train: frames 0-279 of DeepVideoMVS's HoloLens sequence 000 at 270x180 (MIT)",
     "train_frames": [0, 210], "val_frames": [210, 280],  # [start, stop) of the source's frames
     "lidar": {"beams": 16, "elevation": [-31.0, -1.0], "column_step": 2},  # sparsify --pattern lidar
-    "steps": 1062, "seed": 0, "overrides": {}, "far_radius": 5.0,
+    "steps": 1600, "seed": 0, "overrides": {"holdout_top": (0.0, 0.6)}, "far_radius": 5.0,
 }
 """Everything that defines the shipped real model: the split, the LiDAR pattern, steps, seed, CPU-recipe overrides.
-1062 steps are what ``benchmarks/real_bench.py --pattern lidar --budget 1500`` reached for seed 0 on a 2-core
-machine; a step count (not a time) keeps the build reproducible."""
+``holdout_top``: the top of each sample's scan is hidden from the network's input during training (the
+``benchmarks/real_bench.py`` lever ``holdout-top``, which carries over to frames the model never saw). 1600 steps
+are what ``real_bench.py --pattern lidar --budget 1500 --runs holdout-top`` reached for seed 0 on a 2-core machine;
+a step count (not a time) keeps the build reproducible."""
 
 MODELS: dict[str, tuple[str, str, str, str]] = {
     "synthetic": ("WEIGHTS", "CARD", "MODEL_CARD.md", "make pretrained"),
@@ -367,6 +369,7 @@ def _real_card_markdown(c: dict) -> str:
         f"{r['lidar']['column_step']} columns; nothing above the axis).", "",
         f"- Built by: `{c['command']}` (commit `{c['commit']}`), {c['train_seconds'] / 60:.1f} minutes of training "
         f"for {c['steps']} steps at 270x180, batch {c['config']['batch_size']}, seed {r['seed']}."
+        + (f" CPU recipe overrides {json.dumps(r['overrides'])}." if r["overrides"] else "")
         + (f" {c['note']}" if c.get("note") else ""),
         f"- Training data: {r['source']}, frames {r['train_frames'][0]}-{r['train_frames'][1] - 1}; PnP poses: "
         f"{c['poses_ok']} of {c['poses_total']} pairs ok.",

@@ -88,7 +88,10 @@ def test_real_weights_match_their_card_and_are_small():
     assert pretrained.path("real").stat().st_size == card["bytes"] <= 4_000_000, "at most 4 MB in the repository"
     ckpt = train.load_checkpoint(pretrained.path("real"))
     assert ckpt["dtype"] == "float16" and "optimizer" not in ckpt and ckpt["step"] == card["steps"]
-    assert json.loads(ckpt["config"])["recipe"] == "cpu" and card["steps"] == pretrained.REAL_RECIPE["steps"]
+    config = json.loads(ckpt["config"])
+    assert config["recipe"] == "cpu" and card["steps"] == pretrained.REAL_RECIPE["steps"]
+    for key, value in pretrained.REAL_RECIPE["overrides"].items():  # trained with the recipe's overrides
+        assert config[key] == (list(value) if isinstance(value, tuple) else value), key
     assert (pretrained.ROOT / "MODEL_CARD_real.md").read_text().count(card["sha256"]) == 1
 
 
