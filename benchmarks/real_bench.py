@@ -19,9 +19,9 @@ Every run trains self-supervised (PnP poses, no gt) with the CPU recipe plus the
 pixel, pixels farther than ``--far`` px from every sparse point, and pixels **beyond the sensor** (above the top
 measured pixel of their column). Each region's RMSE is divided by the **best** classical fill's RMSE in that
 region (nearest, linear, IP-Basic), and by its lambda_p = 0 ablation's where that was run (``<run>-no-photo`` when it
-is in the table, else ``no-photo``). Seeds give mean
-+- standard deviation. Finished runs are kept (``OUT/<run>_s<seed>/result.json``) and reused, so an
-interrupted benchmark continues where it stopped; ``--fresh`` retrains.
+is in the table, else ``no-photo``). Seeds give mean +- standard deviation. Finished runs are kept
+(``OUT/<run>_s<seed>/result.json``) and reused, so an interrupted benchmark continues where it stopped; ``--fresh``
+retrains.
 
 Every run is also scored on the frames it trained on (``fit_*`` keys, a second table): training never reads their
 gt, so this measures what the self-supervised objective taught the network about those very frames, next to what

@@ -270,6 +270,7 @@ def test_holdout_top_hides_every_point_above_a_row_from_the_input_only(data_root
         kept_top = int(rows_in[0])
         # the cut row lies in [top + 0.3 (bottom - top), top + 0.6 (bottom - top)]; every row below it is intact
         assert top + 0.3 * (bottom - top) - 1 <= kept_top
+        assert torch.equal(s_in[math.ceil(top + 0.6 * (bottom - top)):], s_all[math.ceil(top + 0.6 * (bottom - top)):])
         assert torch.equal(s_in[kept_top:], s_all[kept_top:]) and not (s_in[:kept_top] > 0).any()
         assert torch.equal(s_in[kept_top], s_all[kept_top]) and int(rows_in[-1]) == bottom
         torch.testing.assert_close(item["prior"], torch.from_numpy(prior_maps(s_in.numpy())))
