@@ -116,10 +116,15 @@ def test_a_second_interrupt_aborts_at_once_and_keeps_the_last_checkpoint(synthet
 def test_without_pausing_an_interrupt_stops_at_once(synthetic_rooms, tmp_path, monkeypatch):
     """``Trainer.pause_on_interrupt = False``: what demo and pretrained use, which go on after ``fit``."""
     monkeypatch.setattr(Trainer, "pause_on_interrupt", False)
+    # Python's own SIGINT handler, whatever the test process inherited (a shell's background job ignores SIGINT)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     signal_at(monkeypatch, 2)
     run = tmp_path / "run"
-    with pytest.raises(TrainingAborted, match=r"aborted at step 2 by an interrupt; .*checkpoint\.pt \(step 1\)"):
-        Trainer(make_cfg(synthetic_rooms, run, 6, checkpoint_every=1)).fit()
+    try:
+        with pytest.raises(TrainingAborted, match=r"aborted at step 2 by an interrupt; .*checkpoint\.pt \(step 1\)"):
+            Trainer(make_cfg(synthetic_rooms, run, 6, checkpoint_every=1)).fit()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert load_checkpoint(run / "checkpoint.pt")["step"] == 1 and no_temporary_files(run)
 
 
