@@ -122,6 +122,8 @@ class TrainConfig:
     holdout_top: tuple[float, float] | None = _f(None, "beyond the paper: hide every sparse point above a random "
                                                  "row, a fraction in [LO, HI] of the way from the top point to the "
                                                  "bottom one; the depth loss still sees them (none: off)")
+    holdout_top_p: float = _f(1.0, "beyond the paper: with --holdout-top, the probability that a training sample's "
+                              "top is hidden (the others keep every point)")
     batch_size: int = _f(16, "batch size per process")
     steps: int | None = _f(None, "total optimiser steps (overrides --epochs)", group="length")
     epochs: int = _f(30, "total epochs", group="length")
@@ -182,6 +184,8 @@ class TrainConfig:
             raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
         if self.holdout_top is not None and not 0 <= self.holdout_top[0] <= self.holdout_top[1] < 1:
             raise ValueError(f"holdout_top: expected fractions 0 <= LO <= HI < 1, got {self.holdout_top}")
+        if not 0 <= self.holdout_top_p <= 1:
+            raise ValueError(f"holdout_top_p: expected a probability in [0, 1], got {self.holdout_top_p}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads: expected a positive number of CPU threads or none, got {self.threads}")
         if not self.cache_mb >= 0:

@@ -69,6 +69,8 @@ class AugmentConfig:
     row ``v_cut = v_min + f (v_max - v_min)``, ``f`` drawn from that range, ``v_min`` / ``v_max`` the rows of
     the sample's top and bottom points: the network must extrapolate the hidden top of the scan from the
     image and the points below it, which is what it does beyond the sensor's top beam at test time.
+    ``holdout_top_p`` is the probability that a sample's top is hidden (1: every sample); the others keep
+    every point, as at test time.
     """
 
     flip: bool = True
@@ -79,6 +81,7 @@ class AugmentConfig:
     hue: float = 0.05
     holdout: tuple[float, float] | None = None
     holdout_top: tuple[float, float] | None = None
+    holdout_top_p: float = 1.0
 
 
 @dataclass
@@ -223,6 +226,9 @@ class SequenceDataset(torch.utils.data.Dataset):
             if not 0 <= lo <= hi < 1:
                 raise ValueError("augment.holdout_top: expected a range 0 <= lo <= hi < 1 of the points' row "
                                  f"extent, got {augment.holdout_top}")
+            if not 0 <= augment.holdout_top_p <= 1:
+                raise ValueError("augment.holdout_top_p: expected a probability in [0, 1], "
+                                 f"got {augment.holdout_top_p}")
         if fresh_points is not None and (int(fresh_points) != fresh_points or fresh_points < 1):
             raise ValueError(f"fresh_points: expected a positive number of points or None, got {fresh_points!r}")
         self.fresh_points = None if fresh_points is None else int(fresh_points)
@@ -492,10 +498,12 @@ class SequenceDataset(torch.utils.data.Dataset):
         return sample_sparse(gt, n, np.random.default_rng((self.seed, 7919, self.epoch, k, t)))
 
     def _holdout(self, sparse: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Hide the points above a random row (``augment.holdout_top``), then a random fraction (drawn from
-        ``augment.holdout``) of the rest; keep at least one point (the bottom row's, for the first)."""
+        """Hide the points above a random row (``augment.holdout_top``, with probability ``holdout_top_p``), then a
+        random fraction (drawn from ``augment.holdout``) of the rest; keep at least one point (the bottom row's, for
+        the first)."""
         out = sparse.copy()
-        if self.augment.holdout_top:
+        p = self.augment.holdout_top_p
+        if self.augment.holdout_top and (p >= 1 or float(rng.uniform()) < p):  # p = 1 draws nothing extra
             lo, hi = self.augment.holdout_top
             rows = np.nonzero((out > 0).any(axis=1))[0]
             if len(rows):

@@ -289,6 +289,28 @@ def test_holdout_top_keeps_the_bottom_row_when_the_cut_reaches_it():
     assert out[2, 1] == 0 and out[9, 3] == 2.0 and out[9, 5] == 3.0 and sparse[2, 1] == 1.0
 
 
+def test_holdout_top_p_hides_the_top_of_that_share_of_samples_only():
+    ds = SequenceDataset.__new__(SequenceDataset)
+    sparse = np.zeros((10, 8), np.float32)
+    sparse[2, 1], sparse[5, 4], sparse[9, 3] = 1.0, 1.5, 2.0
+    hidden = {}
+    for p in (0.0, 0.3, 1.0):
+        ds.augment = AugmentConfig(holdout_top=(0.5, 0.5), holdout_top_p=p)
+        rng = np.random.default_rng(0)
+        outs = [ds._holdout(sparse, rng) for _ in range(400)]
+        assert all(np.array_equal(o, sparse) or np.array_equal(o[:6], 0 * o[:6]) and o[9, 3] == 2.0 for o in outs)
+        hidden[p] = np.mean([not np.array_equal(o, sparse) for o in outs])
+    assert hidden[0.0] == 0 and hidden[1.0] == 1 and 0.24 < hidden[0.3] < 0.36
+    # p = 1 draws nothing more than the cut row: the same stream as before the probability existed
+    ds.augment = AugmentConfig(holdout_top=(0.0, 0.6), holdout_top_p=1.0)
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    ds._holdout(sparse, a)
+    b.uniform(0.0, 0.6)
+    assert a.uniform() == b.uniform()
+    with pytest.raises(ValueError, match="holdout_top_p"):
+        train.TrainConfig(data="x", holdout_top=(0.0, 0.6), holdout_top_p=1.5).validate()
+
+
 def test_brightness_jitter_is_a_factor(data_root):
     aug = AugmentConfig(flip=False, crop=False, brightness=0.2, contrast=0, saturation=0, hue=0)
     ds = SequenceDataset(data_root, pose="gt", augment=aug)
