@@ -138,6 +138,8 @@ class TrainConfig:
     photo_full_res: bool = _f(True, "the photometric error of every scale at the full image size (the paper, "
                               "Monodepth2); --no-photo-full-res: each coarse scale's at its own size (Monodepth v1, "
                               "beyond the paper: a third of the photometric work)")
+    loss_scales: int | None = _f(None, "beyond the paper: the objective over the finest N of the decoder's scales "
+                                 "only (none: all four, the paper)")
     automask_tol: float = _f(2e-4, "auto-mask tolerance: a warped error must beat the identity error by this much "
                              "(measured: losses.AUTOMASK_TOL)")
     depth_reduction: str = _f("sum", "sparse-depth term: sum over measured pixels (paper) or their mean",
@@ -184,6 +186,8 @@ class TrainConfig:
             raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
         if self.holdout_top is not None and not 0 <= self.holdout_top[0] <= self.holdout_top[1] < 1:
             raise ValueError(f"holdout_top: expected fractions 0 <= LO <= HI < 1, got {self.holdout_top}")
+        if self.loss_scales is not None and self.loss_scales < 1:
+            raise ValueError(f"loss_scales: expected a number of scales >= 1 or None, got {self.loss_scales}")
         if not 0 <= self.holdout_top_p <= 1:
             raise ValueError(f"holdout_top_p: expected a probability in [0, 1], got {self.holdout_top_p}")
         if self.threads is not None and self.threads < 1:

@@ -555,7 +555,7 @@ class Trainer:
         poses = list(batch["T_s_t"].unbind(1))
         l1 = cfg.mode == "l1-photo"
         return total_loss(batch["rgb"], sources, poses, batch["pose_valid"], batch["K"],
-                          sparse, out["inv_depth"], lambda_d=cfg.lambda_d,
+                          sparse, out["inv_depth"][:cfg.loss_scales], lambda_d=cfg.lambda_d,
                           lambda_s=cfg.lambda_s, alpha=0.0 if l1 else cfg.alpha, lambda_p=cfg.lambda_p,
                           automask=not l1, min_reproj=not l1,
                           depth_reduction=cfg.depth_reduction, automask_tol=cfg.automask_tol,
