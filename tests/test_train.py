@@ -232,6 +232,26 @@ def test_train_step_with_infinite_loss_touches_nothing(data_root, tmp_path, monk
     assert all(torch.equal(v, before[n]) for n, v in tr.model.state_dict().items())
 
 
+def test_loss_scales_is_the_objective_over_the_finest_scales_only(data_root, tmp_path):
+    from selfdeco_lite.losses import total_loss
+
+    tr = Trainer(make_cfg(data_root, tmp_path / "run", 2, loss_scales=2))
+    tr.net.eval()  # no dropout or batch statistics between the two forwards
+    batch = next(iter(tr._loader()))
+    with torch.no_grad():
+        loss, _ = tr.loss(batch)
+        inv = tr.net(batch["rgb_aug"], batch["sparse"], batch.get("prior"))["inv_depth"]
+        assert len(inv) == 4
+        args = (batch["rgb"], list(batch["sources"].unbind(1)), list(batch["T_s_t"].unbind(1)), batch["pose_valid"],
+                batch["K"], batch["sparse_all"])
+        two, _ = total_loss(*args, inv[:2])
+        four, _ = total_loss(*args, inv)
+    torch.testing.assert_close(loss, two)
+    assert not torch.allclose(loss, four)
+    with pytest.raises(ValueError, match="loss_scales"):
+        make_cfg(data_root, tmp_path / "bad", 2, loss_scales=0).validate()
+
+
 # ----------------------------------------------------------------------------- modes and validation
 
 
