@@ -581,7 +581,7 @@ def _elevation(text: str) -> tuple[float, float]:
 
 def _add_sparsify(sub: argparse._SubParsersAction) -> None:
     """sparsify SRC OUT [--pattern lidar|uniform] [--beams N] [--elevation=LO:HI] ..."""
-    from .sparsify import PATTERNS
+    from .config import PATTERNS
 
     s = sub.add_parser(
         "sparsify", help=SUMMARIES["sparsify"],

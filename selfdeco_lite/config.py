@@ -17,7 +17,7 @@ from pathlib import Path
 __all__ = ["TrainConfig", "CPU_RECIPE", "RECIPES", "resolve_recipe", "MODES", "MODE_DEFAULTS", "MA2019_MODE",
            "CONFIG_VERSION", "check_config_version", "load_config", "VARIANTS", "MA2019_VARIANTS", "NETWORKS",
            "RESNET_BLOCKS", "METHODS", "DEFAULT_METHOD", "DEFAULT_MAX_KEYPOINTS", "FILLS",
-           "BASELINES"]
+           "BASELINES", "PATTERNS"]
 
 # ----------------------------------------------------------------------------- choice lists
 
@@ -43,6 +43,9 @@ FILLS = ("nearest", "linear")
 BASELINES = ("nn", "linear", "ipbasic")
 """Names accepted by :func:`selfdeco_lite.baselines.make_baseline` and ``python -m selfdeco_lite evaluate
 --baseline``."""
+
+PATTERNS = ("lidar", "uniform")
+"""The sparse patterns :func:`selfdeco_lite.sparsify.sparsify_sequence` writes."""
 
 PNP_METHODS = ("epnp", "sqpnp", "magsac")
 """Robust PnP solvers of :attr:`selfdeco_lite.pose.PoseOptions.pnp` (defined here for the command line)."""

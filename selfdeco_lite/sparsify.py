@@ -28,14 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from . import io
+from .config import PATTERNS
 from .geometry import sample_sparse, validate_intrinsics
 from .utils import progress_bar
 
 __all__ = ["PATTERNS", "SPARSIFY_FILE", "KITTI_ELEVATION", "beam_elevations", "lidar_beam_rows", "lidar_pattern",
            "uniform_pattern", "frame_rng", "sparsify_sequence", "sparsify_dataset"]
 
-PATTERNS = ("lidar", "uniform")
-"""The patterns :func:`sparsify_sequence` writes."""
 SPARSIFY_FILE = "SPARSIFY.json"
 """Written into every output sequence folder: the pattern, its parameters and points per frame."""
 KITTI_ELEVATION = (-25.0, 3.0)

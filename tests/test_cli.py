@@ -203,7 +203,8 @@ def test_top_level_help_lists_the_commands():
 TORCH_FREE_HELP = """
 import sys
 from selfdeco_lite.cli import build_parser, main
-for argv in (["--help"], ["train", "--help"], ["poses", "--help"], ["evaluate", "--help"]):
+from selfdeco_lite.cli import SUMMARIES
+for argv in (["--help"], *([command, "--help"] for command in SUMMARIES)):
     try:
         main(argv)
     except SystemExit as e:
@@ -214,7 +215,7 @@ print("imported:", sorted(m for m in ("torch", "cv2", "numpy") if m in sys.modul
 
 
 def test_help_and_the_train_parser_import_no_torch():
-    """``--help`` and ``train --help`` (and poses', evaluate's) build their parsers from selfdeco_lite.config."""
+    """``--help`` and every command's ``--help`` build their parsers from selfdeco_lite.config."""
     out = subprocess.run([sys.executable, "-c", TORCH_FREE_HELP], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.splitlines()[-1] == "imported: []"
@@ -222,13 +223,14 @@ def test_help_and_the_train_parser_import_no_torch():
 
 
 def test_the_choice_lists_have_one_definition():
-    from selfdeco_lite import baselines, config, keypoints, model, train
+    from selfdeco_lite import baselines, config, keypoints, model, sparsify, train
 
     assert train.TrainConfig is config.TrainConfig and train.load_config is config.load_config
     assert train.CPU_RECIPE is config.CPU_RECIPE and train.RECIPES is config.RECIPES
     assert model.VARIANTS is config.VARIANTS and model.RESNET_BLOCKS is config.RESNET_BLOCKS
     assert keypoints.METHODS is config.METHODS and keypoints.DEFAULT_METHOD == config.DEFAULT_METHOD
     assert baselines.BASELINES is config.BASELINES and baselines.FILLS is config.FILLS
+    assert sparsify.PATTERNS is config.PATTERNS
 
 
 def test_a_command_parser_declares_only_its_own_arguments():
