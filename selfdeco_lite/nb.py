@@ -109,13 +109,15 @@ def live_data(root: str | Path | None = None, progress: bool = False) -> Path:
 def live_config(root: str | Path | None = None, name: str = "live", **overrides):
     """The live run's :class:`selfdeco_lite.train.TrainConfig`: the CPU recipe on :func:`live_data` with PnP
     poses, augmentation on, ``LIVE["steps"]`` steps, run folder ``root/runs/<name>``; ``overrides`` on top
-    (e.g. ``lambda_p=0`` for the ablation without the photometric term)."""
+    (e.g. ``lambda_p=0`` for the ablation without the photometric term; ``None`` clears a recipe value, e.g.
+    ``outside_bound=None``, as ``--outside-bound none`` does on the command line)."""
     from .train import load_config
 
     root = Path(root) if root is not None else course_dir()
     values = {"size": None, "batch_size": 4, "pose": "pnp", "augment": True, "progress": False,
               "steps": LIVE["steps"], "checkpoint_every": 10**6, **overrides}
-    return load_config(None, recipe="cpu", data=str(root / "train"), out=str(root / "runs" / name), **values)
+    return load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None],
+                       data=str(root / "train"), out=str(root / "runs" / name), **values)
 
 
 def live_run(root: str | Path | None = None, name: str = "live", **overrides) -> Path:

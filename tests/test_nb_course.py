@@ -17,6 +17,8 @@ def test_live_config_is_the_cpu_recipe_with_pnp_poses_and_takes_overrides(tmp_pa
     cfg = nb.live_config(tmp_path, "abl", lambda_p=0.0)
     assert cfg.recipe == "cpu" and cfg.pose == "pnp" and cfg.augment and cfg.steps == nb.LIVE["steps"]
     assert cfg.lambda_p == 0.0 and cfg.out == str(tmp_path / "runs" / "abl")
+    assert nb.live_config(tmp_path).outside_bound == 1.0  # the recipe's value, cleared only when asked
+    assert nb.live_config(tmp_path, outside_bound=None).outside_bound is None
 
 
 def test_live_run_reuses_a_finished_run_of_the_same_config_only(tmp_path, monkeypatch):
