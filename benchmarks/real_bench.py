@@ -62,6 +62,7 @@ RUNS: dict[str, dict] = {
     "holdout-top-1-scale": {"holdout_top": (0.0, 0.6), "loss_scales": 1},
     "holdout-top-1-scale-no-photo": {"holdout_top": (0.0, 0.6), "loss_scales": 1, "lambda_p": 0.0},
     "holdout-top-own-res": {"holdout_top": (0.0, 0.6), "photo_full_res": False},
+    "holdout-top-offsets-1-3": {"holdout_top": (0.0, 0.6), "offsets": (-3, -1, 1, 3)},
     "lambda-d-3e-2": {"lambda_d": 3e-2},
     "nearest-prior": {"prior": "nearest"},
     "no-full-res": {"full_res": False},
