@@ -481,7 +481,9 @@ class SequenceDataset(torch.utils.data.Dataset):
         if self.one_source:
             item["offset"] = self.offsets[chosen[0]]
         if self.prior is not None:
-            cacheable = not held_out and self.fresh_points is None
+            # the prior of an input the hold-out left whole (holdout_top_p < 1, or a cut above the top point) is the
+            # un-held-out one, so it comes from the cache too
+            cacheable = self.fresh_points is None and (not held_out or np.array_equal(sparse_in, sparse))
             item["prior"] = torch.from_numpy(self._prior(k, t, geo, sparse_in, cacheable=cacheable).copy())
         if self.with_gt:
             item["gt"] = torch.from_numpy(self._image(k, t, geo, "gt"))[None].float()

@@ -202,8 +202,7 @@ def test_top_level_help_lists_the_commands():
 
 TORCH_FREE_HELP = """
 import sys
-from selfdeco_lite.cli import build_parser, main
-from selfdeco_lite.cli import SUMMARIES
+from selfdeco_lite.cli import SUMMARIES, build_parser, main
 for argv in (["--help"], *([command, "--help"] for command in SUMMARIES)):
     try:
         main(argv)

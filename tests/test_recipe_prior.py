@@ -289,6 +289,17 @@ def test_holdout_top_keeps_the_bottom_row_when_the_cut_reaches_it():
     assert out[2, 1] == 0 and out[9, 3] == 2.0 and out[9, 5] == 3.0 and sparse[2, 1] == 1.0
 
 
+def test_an_input_the_holdout_leaves_whole_takes_its_prior_from_the_cache(data_root):
+    aug = AugmentConfig(flip=False, crop=False, brightness=0, contrast=0, saturation=0, hue=0, holdout_top=(0.0, 0.6),
+                        holdout_top_p=0.0)
+    ds = SequenceDataset(data_root, pose="gt", augment=aug, prior="linear", seed=5)
+    item = ds[0]
+    assert torch.equal(item["sparse"], item["sparse_all"])
+    assert any(key[0] == "prior" for key in ds._cache)
+    torch.testing.assert_close(item["prior"], torch.from_numpy(prior_maps(item["sparse"][0].numpy())))
+    torch.testing.assert_close(ds[0]["prior"], item["prior"])
+
+
 def test_holdout_top_p_hides_the_top_of_that_share_of_samples_only():
     ds = SequenceDataset.__new__(SequenceDataset)
     sparse = np.zeros((10, 8), np.float32)
