@@ -58,6 +58,7 @@ RUNS: dict[str, dict] = {
     "holdout": {"holdout": (0.1, 0.4), "lambda_d": 1e-2},
     "holdout-top": {"holdout_top": (0.0, 0.6)},
     "holdout-top-no-photo": {"holdout_top": (0.0, 0.6), "lambda_p": 0.0},
+    "holdout-top-unsupervised": {"holdout_top": (0.0, 0.6), "holdout_supervised": False},
     "1-scale": {"loss_scales": 1},
     "holdout-top-1-scale": {"holdout_top": (0.0, 0.6), "loss_scales": 1},
     "holdout-top-1-scale-no-photo": {"holdout_top": (0.0, 0.6), "loss_scales": 1, "lambda_p": 0.0},

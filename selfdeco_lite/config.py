@@ -127,6 +127,9 @@ class TrainConfig:
                                                  "bottom one; the depth loss still sees them (none: off)")
     holdout_top_p: float = _f(1.0, "beyond the paper: with --holdout-top, the probability that a training sample's "
                               "top is hidden (the others keep every point)")
+    holdout_supervised: bool = _f(True, "beyond the paper: with --holdout / --holdout-top, the hidden points still "
+                                  "count in the sparse-depth loss; --no-holdout-supervised: they leave the loss too, "
+                                  "so only the images and the smoothness speak for the hidden region")
     batch_size: int = _f(16, "batch size per process")
     steps: int | None = _f(None, "total optimiser steps (overrides --epochs)", group="length")
     epochs: int = _f(30, "total epochs", group="length")

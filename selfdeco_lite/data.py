@@ -70,7 +70,9 @@ class AugmentConfig:
     the sample's top and bottom points: the network must extrapolate the hidden top of the scan from the
     image and the points below it, which is what it does beyond the sensor's top beam at test time.
     ``holdout_top_p`` is the probability that a sample's top is hidden (1: every sample); the others keep
-    every point, as at test time.
+    every point, as at test time. ``holdout_supervised=False`` drops the hidden points from the losses too
+    (``sparse_all`` is then the network's input): the hold-out only changes what the network sees, and the
+    region it hides is taught by the images and the smoothness alone, as beyond the sensor at test time.
     """
 
     flip: bool = True
@@ -82,6 +84,7 @@ class AugmentConfig:
     holdout: tuple[float, float] | None = None
     holdout_top: tuple[float, float] | None = None
     holdout_top_p: float = 1.0
+    holdout_supervised: bool = True
 
 
 @dataclass
@@ -189,7 +192,8 @@ class SequenceDataset(torch.utils.data.Dataset):
 
     Each item is a dict: ``rgb`` (3,H,W) float [0,1] target, ``rgb_aug`` (3,H,W) network input,
     ``sources`` (S,3,H,W), ``sparse`` (1,H,W) metres (the network's input), ``sparse_all`` (1,H,W)
-    every measured point (differs from ``sparse`` only with ``augment.holdout``; the losses use it),
+    every measured point (differs from ``sparse`` only with ``augment.holdout`` / ``holdout_top``, unless
+    ``holdout_supervised`` is off; the losses use it),
     ``K`` (3,3), ``T_s_t`` (S,4,4), ``pose_valid`` (S,) bool, ``index``, ``prior`` (2,H,W) when asked and
     ``gt`` (1,H,W) when asked, ``offset`` (int) with ``one_source``.
     """
@@ -472,7 +476,8 @@ class SequenceDataset(torch.utils.data.Dataset):
             "rgb_aug": self._jitter(rgb_t, rng) if rng is not None else rgb_t,
             "sources": torch.stack([to_t(s) for s in sources]),
             "sparse": torch.from_numpy(sparse_in)[None].float(),
-            "sparse_all": torch.from_numpy(sparse)[None].float(),
+            "sparse_all": torch.from_numpy(sparse if not held_out or self.augment.holdout_supervised
+                                           else sparse_in)[None].float(),
             "K": torch.from_numpy(K).float(),
             "T_s_t": torch.from_numpy(T).float(),
             "pose_valid": torch.from_numpy(valid),

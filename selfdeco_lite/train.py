@@ -346,7 +346,8 @@ class Trainer:
         random.seed(cfg.seed)
 
         pose = "gt" if cfg.pose == "gt" else "pnp"
-        augment = (AugmentConfig(holdout=cfg.holdout, holdout_top=cfg.holdout_top, holdout_top_p=cfg.holdout_top_p)
+        augment = (AugmentConfig(holdout=cfg.holdout, holdout_top=cfg.holdout_top, holdout_top_p=cfg.holdout_top_p,
+                                 holdout_supervised=cfg.holdout_supervised)
                    if cfg.augment else None)
         self.dataset = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                                        pnp_method=cfg.pnp_method, augment=augment,

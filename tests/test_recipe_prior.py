@@ -300,6 +300,17 @@ def test_an_input_the_holdout_leaves_whole_takes_its_prior_from_the_cache(data_r
     torch.testing.assert_close(ds[0]["prior"], item["prior"])
 
 
+def test_an_unsupervised_holdout_drops_the_hidden_points_from_the_losses_too(data_root):
+    aug = dict(flip=False, crop=False, brightness=0, contrast=0, saturation=0, hue=0, holdout_top=(0.5, 0.5))
+    kept = SequenceDataset(data_root, pose="gt", augment=AugmentConfig(**aug), seed=5)[0]
+    dropped = SequenceDataset(data_root, pose="gt", augment=AugmentConfig(**aug, holdout_supervised=False), seed=5)[0]
+    assert torch.equal(kept["sparse"], dropped["sparse"])  # the same input
+    assert (kept["sparse_all"] > 0).sum() > (kept["sparse"] > 0).sum()  # the hidden points stay in the loss
+    assert torch.equal(dropped["sparse_all"], dropped["sparse"])  # ... or leave it with the input
+    cfg = train.load_config(None, data=str(data_root), holdout_top=(0.5, 0.5), holdout_supervised=False)
+    assert cfg.holdout_supervised is False
+
+
 def test_holdout_top_p_hides_the_top_of_that_share_of_samples_only():
     ds = SequenceDataset.__new__(SequenceDataset)
     sparse = np.zeros((10, 8), np.float32)
