@@ -59,6 +59,8 @@ RUNS: dict[str, dict] = {
     "holdout-top": {"holdout_top": (0.0, 0.6)},
     "holdout-top-no-photo": {"holdout_top": (0.0, 0.6), "lambda_p": 0.0},
     "holdout-top-unsupervised": {"holdout_top": (0.0, 0.6), "holdout_supervised": False},
+    "no-automask": {"automask": False},
+    "holdout-top-no-automask": {"holdout_top": (0.0, 0.6), "automask": False},
     "1-scale": {"loss_scales": 1},
     "holdout-top-1-scale": {"holdout_top": (0.0, 0.6), "loss_scales": 1},
     "holdout-top-1-scale-no-photo": {"holdout_top": (0.0, 0.6), "loss_scales": 1, "lambda_p": 0.0},

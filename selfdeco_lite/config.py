@@ -146,6 +146,10 @@ class TrainConfig:
                               "beyond the paper: a third of the photometric work)")
     loss_scales: int | None = _f(None, "beyond the paper: the objective over the finest N of the decoder's scales "
                                  "only (none: all four, the paper)")
+    automask: bool = _f(True, "Monodepth2's auto-mask: a pixel counts only where a warped source beats the unwarped "
+                        "ones; --no-automask: every usable pixel counts (Monodepth2's --disable_automasking)")
+    min_reproj: bool = _f(True, "Monodepth2's per-pixel minimum over the sources; --no-min-reproj: their mean "
+                          "(Monodepth2's --avg_reprojection)")
     automask_tol: float = _f(2e-4, "auto-mask tolerance: a warped error must beat the identity error by this much "
                              "(measured: losses.AUTOMASK_TOL)")
     depth_reduction: str = _f("sum", "sparse-depth term: sum over measured pixels (paper) or their mean",

@@ -558,7 +558,7 @@ class Trainer:
         return total_loss(batch["rgb"], sources, poses, batch["pose_valid"], batch["K"],
                           sparse, out["inv_depth"][:cfg.loss_scales], lambda_d=cfg.lambda_d,
                           lambda_s=cfg.lambda_s, alpha=0.0 if l1 else cfg.alpha, lambda_p=cfg.lambda_p,
-                          automask=not l1, min_reproj=not l1,
+                          automask=cfg.automask and not l1, min_reproj=cfg.min_reproj and not l1,
                           depth_reduction=cfg.depth_reduction, automask_tol=cfg.automask_tol,
                           photo_full_res=cfg.photo_full_res)
 

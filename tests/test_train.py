@@ -252,6 +252,26 @@ def test_loss_scales_is_the_objective_over_the_finest_scales_only(data_root, tmp
         make_cfg(data_root, tmp_path / "bad", 2, loss_scales=0).validate()
 
 
+@pytest.mark.parametrize("flag", ["automask", "min_reproj"])
+def test_automask_and_min_reproj_switch_the_objectives_terms(data_root, tmp_path, flag):
+    from selfdeco_lite.losses import total_loss
+
+    tr = Trainer(make_cfg(data_root, tmp_path / "run", 2, **{flag: False}))
+    tr.net.eval()
+    batch = next(iter(tr._loader()))
+    with torch.no_grad():
+        loss, _ = tr.loss(batch)
+        inv = tr.net(batch["rgb_aug"], batch["sparse"], batch.get("prior"))["inv_depth"]
+        args = (batch["rgb"], list(batch["sources"].unbind(1)), list(batch["T_s_t"].unbind(1)), batch["pose_valid"],
+                batch["K"], batch["sparse_all"], inv)
+        off, _ = total_loss(*args, **{flag: False})
+        on, _ = total_loss(*args)
+    torch.testing.assert_close(loss, off)
+    assert not torch.allclose(loss, on)
+    cfg = load_config(data="d", **{flag: False})
+    assert getattr(cfg, flag) is False and getattr(load_config(data="d"), flag) is True
+
+
 # ----------------------------------------------------------------------------- modes and validation
 
 
