@@ -61,6 +61,8 @@ RUNS: dict[str, dict] = {
     "holdout-top-unsupervised": {"holdout_top": (0.0, 0.6), "holdout_supervised": False},
     "no-automask": {"automask": False},
     "holdout-top-no-automask": {"holdout_top": (0.0, 0.6), "automask": False},
+    "size-180x120": {"size": (120, 180)},
+    "holdout-top-size-180x120": {"holdout_top": (0.0, 0.6), "size": (120, 180)},
     "1-scale": {"loss_scales": 1},
     "holdout-top-1-scale": {"holdout_top": (0.0, 0.6), "loss_scales": 1},
     "holdout-top-1-scale-no-photo": {"holdout_top": (0.0, 0.6), "loss_scales": 1, "lambda_p": 0.0},
@@ -105,6 +107,11 @@ def run_name(name: str, args: argparse.Namespace) -> str:
     return name + ("@val" if args.train_on == "val" else "")
 
 
+def predictor(run: Path) -> ModelPredictor:
+    """A run's model, its network at its training size (``--size``), its depth at the frames' own size."""
+    return ModelPredictor(run / "checkpoint.pt", size="train")
+
+
 def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argparse.Namespace, extra: dict) -> dict:
     """Train one run for one seed (or reuse its result) and score it per region, on ``VAL`` and on the frames it
     trained on (``fit_*``; a result written before those keys existed gets them from its checkpoint)."""
@@ -124,10 +131,10 @@ def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argpars
         tr.fit()
         seconds = time.perf_counter() - t0
         res = {"run": label, "seed": seed, "steps": tr.step, "images_per_s": tr.step * cfg.batch_size / seconds,
-               **evaluate.evaluate_regions({"run": ModelPredictor(out / "checkpoint.pt")}, val_dir, args.far)["run"]}
+               **evaluate.evaluate_regions({"run": predictor(out)}, val_dir, args.far)["run"]}
     if "fit_rmse" not in res:
         fit = (res if fit_dir == val_dir else
-               evaluate.evaluate_regions({"run": ModelPredictor(out / "checkpoint.pt")}, fit_dir, args.far)["run"])
+               evaluate.evaluate_regions({"run": predictor(out)}, fit_dir, args.far)["run"])
         res.update({f"fit_{k}": v for k, v in fit.items() if k in dict(REGION_KEYS).values() or k == "images"})
         with io.atomic_write(done) as tmp:
             tmp.write_text(json.dumps(res, indent=1))
@@ -141,7 +148,7 @@ def figure(checkpoint: Path, val_dir: Path, path: Path) -> None:
 
     seq = io.read_sequence(io.find_sequences(val_dir)[0])
     f = seq.frame(len(seq) // 2)
-    model = evaluate.predict(ModelPredictor(checkpoint), f.rgb, f.sparse, seq.K)
+    model = evaluate.predict(ModelPredictor(checkpoint, size="train"), f.rgb, f.sparse, seq.K)
     fill = evaluate.predict(evaluate.make_predictor(baseline="linear"), f.rgb, f.sparse, seq.K)
     lo, hi = viz.depth_range(f.gt)
     gt = np.where(f.gt > 0, f.gt, np.nan)

@@ -63,6 +63,15 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _net_size(text: str) -> tuple[int, int] | str:
+    """``--net-size``: ``train`` (the checkpoint's training size) or ``WxH``."""
+    return "train" if text.lower() == "train" else _size(text)
+
+
+_NET_SIZE_HELP = ("run the network at this size, WxH, or at the checkpoint's training size (train), and resize its "
+                  "depth back to the input's size (default: the input's own size)")
+
+
 # ----------------------------------------------------------------------------- synth
 
 def _add_synth(sub: argparse._SubParsersAction) -> None:
@@ -373,6 +382,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, help="sequence folders to complete, frame by frame (instead of --rgb/--sparse)")
     p.add_argument("--out", type=Path, required=True, help="output depth PNG; with --data, a folder")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--net-size", type=_net_size, default=None, metavar="WxH|train", help=_NET_SIZE_HELP)
     p.set_defaults(func=_run_predict)
 
 
@@ -383,7 +393,7 @@ def _run_predict(args: argparse.Namespace) -> int:
     one_frame = args.rgb is not None or args.sparse is not None
     if (args.data is not None and one_frame) or (args.data is None and (args.rgb is None or args.sparse is None)):
         raise ValueError("predict: give either --rgb and --sparse (one frame) or --data (sequence folders)")
-    predictor = ModelPredictor(args.checkpoint, args.device)
+    predictor = ModelPredictor(args.checkpoint, args.device, size=args.net_size)
     if args.data is not None:
         return _predict_folders(predictor, args.data, args.out)
     rgb = io.read_rgb(args.rgb)
@@ -464,6 +474,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="with --regions: the far region is farther than PX pixels from every point (default 5)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON")
     p.add_argument("--device", default="cpu", help="device for --checkpoint (default cpu)")
+    p.add_argument("--net-size", type=_net_size, default=None, metavar="WxH|train",
+                   help="with --checkpoint: " + _NET_SIZE_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_evaluate)
 
@@ -497,8 +509,11 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     cap = NYU_MAX_DEPTH if args.protocol == "nyuv2" and args.max_depth is None else args.max_depth
     # IP-Basic inverts depth below its cap: the evaluation cap where there is one, else KITTI's 100 m.
     fill_cap = cap if cap is not None and args.protocol != "kitti" else IPBASIC_KITTI_CAP
+    if args.net_size is not None and args.checkpoint is None:
+        print("error: --net-size is for --checkpoint (a baseline fills at the input's size)", file=sys.stderr)
+        return EXIT_USAGE
     predictor = make_predictor(baseline=args.baseline, checkpoint=args.checkpoint, max_depth=fill_cap,
-                               device=args.device)
+                               device=args.device, size=args.net_size)
     if args.protocol == "nyuv2":
         mat, split = _nyuv2_paths(args.data, args.split)
         if split is None:

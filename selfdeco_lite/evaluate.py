@@ -60,7 +60,8 @@ Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], "np.ndarray | torch.T
 
 
 def make_predictor(baseline: str | None = None, checkpoint: str | Path | None = None,
-                   predictor: Predictor | None = None, max_depth: float = 100.0, device: str = "cpu") -> Predictor:
+                   predictor: Predictor | None = None, max_depth: float = 100.0, device: str = "cpu",
+                   size: tuple[int, int] | str | None = None) -> Predictor:
     """The one place a predictor comes from; exactly one of the three sources.
 
     Args:
@@ -70,6 +71,7 @@ def make_predictor(baseline: str | None = None, checkpoint: str | Path | None = 
         predictor: any callable ``(rgb, sparse, K) -> depth``, returned as is (e.g. a lambda around a model).
         max_depth: IP-Basic's inversion depth (KITTI 100 m, NYUv2 10 m).
         device: for checkpoints.
+        size: for checkpoints, the size the network runs at (:class:`selfdeco_lite.predict.ModelPredictor`).
     """
     given = [x is not None for x in (baseline, checkpoint, predictor)]
     if sum(given) != 1:
@@ -86,7 +88,7 @@ def make_predictor(baseline: str | None = None, checkpoint: str | Path | None = 
         raise FileNotFoundError(f"checkpoint not found: {path}")
     from .predict import load_predictor  # torch model code only when a checkpoint is evaluated
 
-    return load_predictor(path, device)
+    return load_predictor(path, device, size=size)
 
 
 def _describe(predictor: Predictor) -> str:

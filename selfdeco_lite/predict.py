@@ -41,7 +41,12 @@ def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu"
 class ModelPredictor:
     """A trained model as an evaluation predictor: ``(rgb (H,W,3) uint8, sparse (H,W) m, K) -> depth (H,W)``.
 
-    The network runs at the image's own size (it pads internally); ``K`` is not needed by the network.
+    The network runs at the image's own size (it pads internally), or at ``size = (H, W)``: the RGB resized as in
+    training (area when shrinking, bilinear when enlarging), the sparse depth by
+    :func:`selfdeco_lite.geometry.resize_sparse_depth` (points move, depths never mix), and the depth map
+    resized back to the input's size bilinearly (``align_corners=False``: pixel centres). ``size="train"`` is the
+    checkpoint's training size (``TrainConfig.size``; the input's own size when it trained at the stored one), for
+    a model trained with ``--size``. ``K`` is not needed by the network.
     Density check: unnormalised sparse convolutions respond to the density of the input (measured pixels
     per pixel), so e.g. training at 640x480 and evaluating 500 points on the 304x228 NYUv2 crop (4.4x
     denser) is a different input distribution. The reference is the range seen in training (the
@@ -55,11 +60,18 @@ class ModelPredictor:
     DENSITY_TOLERANCE = 3.0
     MIN_INPUTS = 5
 
-    def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu"):
+    def __init__(self, checkpoint: str | Path, device: str | torch.device = "cpu",
+                 size: tuple[int, int] | str | None = None):
         self.checkpoint = str(checkpoint)
         self.device = torch.device(device)
         ckpt = load_checkpoint(checkpoint, map_location=self.device)
         self.model = load_model(ckpt, self.device)
+        if size == "train":
+            trained = json.loads(ckpt["config"]).get("size")
+            size = tuple(trained) if trained is not None else None
+        elif size is not None and (isinstance(size, str) or len(size) != 2 or min(int(v) for v in size) < 1):
+            raise ValueError(f"size: expected (H, W) positive, \"train\" or None, got {size!r}")
+        self.size: tuple[int, int] | None = None if size is None else (int(size[0]), int(size[1]))
         self.train_density = self.density_range(ckpt.get("density"))
         self._warned = False
         self._densities: list[float] = []
@@ -92,15 +104,26 @@ class ModelPredictor:
 
     @torch.no_grad()
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
+        h, w = np.shape(sparse)[:2]
+        resize = self.size is not None and self.size != (h, w)
+        if resize:
+            from .data import _resize_rgb
+            from .geometry import resize_sparse_depth
+
+            rgb, sparse = _resize_rgb(np.asarray(rgb), self.size), resize_sparse_depth(np.asarray(sparse), self.size)
         self._check_density(sparse)
         x = image_to_tensor(rgb, self.device)
         s = torch.from_numpy(np.ascontiguousarray(sparse, dtype=np.float32))[None, None].to(self.device)
-        return self.model(x, s)["depth"][0, 0].cpu().numpy()
+        depth = self.model(x, s)["depth"]
+        if resize:
+            depth = torch.nn.functional.interpolate(depth, size=(h, w), mode="bilinear", align_corners=False)
+        return depth[0, 0].cpu().numpy()
 
     def describe(self) -> str:
-        return f"checkpoint({self.checkpoint})"
+        return f"checkpoint({self.checkpoint})" + (f" at {self.size[1]}x{self.size[0]}" if self.size else "")
 
 
-def load_predictor(checkpoint: str | Path, device: str | torch.device = "cpu") -> ModelPredictor:
+def load_predictor(checkpoint: str | Path, device: str | torch.device = "cpu",
+                   size: tuple[int, int] | str | None = None) -> ModelPredictor:
     """A checkpoint as a predictor (what :func:`selfdeco_lite.evaluate.make_predictor` builds for ``--checkpoint``)."""
-    return ModelPredictor(checkpoint, device)
+    return ModelPredictor(checkpoint, device, size=size)

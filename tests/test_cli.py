@@ -174,6 +174,16 @@ def test_evaluate_prints_a_table_and_writes_json(run, data_root, tmp_path, capsy
     assert ("checkpoint" in res["predictor"]) == (source == "checkpoint")
 
 
+def test_evaluate_net_size_runs_the_network_at_that_size(run, data_root, tmp_path, capsys):
+    out = tmp_path / "small.json"
+    assert main(["evaluate", str(data_root), "--checkpoint", str(run / "checkpoint.pt"), "--net-size", "32x24",
+                 "--json", str(out), "--quiet"]) == 0
+    res = json.loads(out.read_text())
+    assert "at 32x24" in res["predictor"] and res["mean"]["n_images"] == 10 and 0 < res["mean"]["rmse"] < 10
+    assert main(["evaluate", str(data_root), "--baseline", "nn", "--net-size", "train"]) == 2
+    assert "--net-size is for --checkpoint" in capsys.readouterr().err
+
+
 def _subcommands() -> dict[str, argparse.ArgumentParser]:
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     return dict(sub.choices)

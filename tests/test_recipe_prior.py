@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import cli, predict, synthetic, train
+from selfdeco_lite import cli, io, predict, synthetic, train
 from selfdeco_lite.baselines import linear_fill, make_baseline, nearest_fill, prior_maps
 from selfdeco_lite.data import AugmentConfig, SequenceDataset
 from selfdeco_lite.geometry import crop_intrinsics, resize_intrinsics
@@ -436,6 +436,35 @@ def test_predictor_warns_when_the_density_differs_from_training(data_root, tmp_p
     with pytest.warns(UserWarning, match="training data's range"):
         for _ in range(predict.ModelPredictor.MIN_INPUTS):  # consistently too sparse: warns by the 5th input
             pred(rgb, few)
+
+
+def test_predictor_runs_the_network_at_the_training_size_and_returns_the_inputs_size(data_root, tmp_path):
+    import torch.nn.functional as F
+
+    from selfdeco_lite.data import _resize_rgb
+    from selfdeco_lite.geometry import resize_sparse_depth
+
+    cfg = train.load_config(None, recipe="cpu", data=str(data_root), out=str(tmp_path / "run"), size=(24, 32),
+                            pose="gt", batch_size=2, steps=1, progress=False)
+    train.Trainer(cfg).fit()
+    path = tmp_path / "run" / "checkpoint.pt"
+    frame = io.read_sequence(next(iter(io.find_sequences(data_root)))).frame(2)  # stored at 64x48
+    at_train = predict.ModelPredictor(path, size="train")
+    assert at_train.size == (24, 32) and "32x24" in at_train.describe()
+    depth = at_train(frame.rgb, frame.sparse)
+    assert depth.shape == (48, 64)
+    x = torch.from_numpy(_resize_rgb(frame.rgb, (24, 32))).permute(2, 0, 1)[None].float() / 255
+    s = torch.from_numpy(resize_sparse_depth(frame.sparse, (24, 32)))[None, None]
+    with torch.no_grad():
+        small = at_train.model(x, s)["depth"]
+    torch.testing.assert_close(torch.from_numpy(depth)[None, None],
+                               F.interpolate(small, size=(48, 64), mode="bilinear", align_corners=False))
+    own = predict.ModelPredictor(path)(frame.rgb, frame.sparse)  # the default: the network at the input's size
+    assert own.shape == (48, 64) and not np.allclose(own, depth)
+    np.testing.assert_array_equal(predict.ModelPredictor(path, size=(48, 64))(frame.rgb, frame.sparse), own)
+    with pytest.raises(ValueError, match="size"):
+        predict.ModelPredictor(path, size=(0, 32))
+    assert cli._net_size("train") == "train" and cli._net_size("32x24") == (24, 32)
 
 
 def test_predictor_density_check_uses_the_training_range_and_reads_old_checkpoints(tmp_path):
