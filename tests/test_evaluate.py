@@ -46,10 +46,12 @@ def test_make_predictor_sources(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="not a selfdeco_lite checkpoint|checkpoint"):
         ev.make_predictor(checkpoint=ckpt)  # an empty file: the loader says what is wrong
     calls = []
-    monkeypatch.setattr(predict, "load_predictor",
-                        lambda path, device: calls.append((path, device)) or (lambda rgb, sparse, K: sparse + 1))
+    monkeypatch.setattr(predict, "load_predictor", lambda path, device, size: calls.append((path, device, size))
+                        or (lambda rgb, sparse, K: sparse + 1))
     p = ev.make_predictor(checkpoint=ckpt, device="cpu")
-    assert p(None, np.zeros(2), None).tolist() == [1.0, 1.0] and calls == [(ckpt, "cpu")]
+    assert p(None, np.zeros(2), None).tolist() == [1.0, 1.0] and calls == [(ckpt, "cpu", None)]
+    ev.make_predictor(checkpoint=ckpt, size="train")
+    assert calls[-1] == (ckpt, "cpu", "train")
 
 
 def test_predict_checks_output():
