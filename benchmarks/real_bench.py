@@ -148,7 +148,7 @@ def figure(checkpoint: Path, val_dir: Path, path: Path) -> None:
 
     seq = io.read_sequence(io.find_sequences(val_dir)[0])
     f = seq.frame(len(seq) // 2)
-    model = evaluate.predict(ModelPredictor(checkpoint, size="train"), f.rgb, f.sparse, seq.K)
+    model = evaluate.predict(predictor(checkpoint.parent), f.rgb, f.sparse, seq.K)
     fill = evaluate.predict(evaluate.make_predictor(baseline="linear"), f.rgb, f.sparse, seq.K)
     lo, hi = viz.depth_range(f.gt)
     gt = np.where(f.gt > 0, f.gt, np.nan)
