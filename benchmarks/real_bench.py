@@ -68,6 +68,8 @@ RUNS: dict[str, dict] = {
     "holdout-top-1-scale-no-photo": {"holdout_top": (0.0, 0.6), "loss_scales": 1, "lambda_p": 0.0},
     "holdout-top-own-res": {"holdout_top": (0.0, 0.6), "photo_full_res": False},
     "holdout-top-offsets-1-3": {"holdout_top": (0.0, 0.6), "offsets": (-3, -1, 1, 3)},
+    "select": {"select_frames": 0.1},
+    "holdout-top-select": {"holdout_top": (0.0, 0.6), "select_frames": 0.1},
     "lambda-d-3e-2": {"lambda_d": 3e-2},
     "nearest-prior": {"prior": "nearest"},
     "no-full-res": {"full_res": False},
@@ -108,8 +110,10 @@ def run_name(name: str, args: argparse.Namespace) -> str:
 
 
 def predictor(run: Path) -> ModelPredictor:
-    """A run's model, its network at its training size (``--size``), its depth at the frames' own size."""
-    return ModelPredictor(run / "checkpoint.pt", size="train")
+    """A run's model (``best.pt`` when it chose its weights, ``select_frames``; else its last ones), its network at
+    its training size (``--size``), its depth at the frames' own size."""
+    best = run / "best.pt"
+    return ModelPredictor(best if best.is_file() else run / "checkpoint.pt", size="train")
 
 
 def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argparse.Namespace, extra: dict) -> dict:
@@ -131,6 +135,7 @@ def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argpars
         tr.fit()
         seconds = time.perf_counter() - t0
         res = {"run": label, "seed": seed, "steps": tr.step, "images_per_s": tr.step * cfg.batch_size / seconds,
+               **({"best_step": tr.select["best_step"]} if tr.select is not None else {}),
                **evaluate.evaluate_regions({"run": predictor(out)}, val_dir, args.far)["run"]}
     if "fit_rmse" not in res:
         fit = (res if fit_dir == val_dir else

@@ -472,6 +472,14 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                         "(above the top sparse point of each column), in the table and the JSON")
     p.add_argument("--far-radius", type=float, default=5.0, metavar="PX",
                    help="with --regions: the far region is farther than PX pixels from every point (default 5)")
+    p.add_argument("--photometric", action="store_true",
+                   help="folder: also the gt-free score per region, the photometric error of the neighbouring "
+                        "views warped with the predicted depth (lower is better; needs poses: `poses DATA` "
+                        "first, or --pose gt); on folders without gt/ the only score")
+    p.add_argument("--offsets", type=int, nargs="+", default=[-1, 1], metavar="O",
+                   help="with --photometric: the neighbouring frames (default -1 1)")
+    p.add_argument("--pose", choices=("pnp", "gt"), default="pnp",
+                   help="with --photometric: the cached PnP poses (default) or the folder's poses.txt")
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON")
     p.add_argument("--device", default="cpu", help="device for --checkpoint (default cpu)")
     p.add_argument("--net-size", type=_net_size, default=None, metavar="WxH|train",
@@ -502,10 +510,11 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     )
 
     show = False if args.quiet else None
-    if args.regions and args.protocol != "folder":
-        print(f"error: --regions is for the folder protocol (sequence folders with gt/), not {args.protocol}",
-              file=sys.stderr)
-        return EXIT_USAGE
+    for flag, on in (("--regions", args.regions), ("--photometric", args.photometric)):
+        if on and args.protocol != "folder":
+            print(f"error: {flag} is for the folder protocol (sequence folders), not {args.protocol}",
+                  file=sys.stderr)
+            return EXIT_USAGE
     cap = NYU_MAX_DEPTH if args.protocol == "nyuv2" and args.max_depth is None else args.max_depth
     # IP-Basic inverts depth below its cap: the evaluation cap where there is one, else KITTI's 100 m.
     fill_cap = cap if cap is not None and args.protocol != "kitti" else IPBASIC_KITTI_CAP
@@ -526,6 +535,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
             print("note: the KITTI protocol evaluates every ground-truth pixel; --max-depth is ignored",
                   file=sys.stderr)
         res = evaluate_kitti(args.data, predictor, limit=args.limit, progress=show)
+    elif args.photometric and not _has_gt(args.data):
+        return _report_photometric(args, predictor, show, {})
     else:
         res = evaluate_folder(args.data, predictor, max_depth=cap, limit=args.limit, progress=show,
                               regions=args.regions, far_radius=args.far_radius)
@@ -533,8 +544,29 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     if args.regions:
         print(format_region_table(res))
     print(f"{res['protocol']}: {res['mean']['n_images']} images in {res['seconds']:.1f} s")
+    if args.photometric:
+        return _report_photometric(args, predictor, show, res)
     if args.json is not None:
         print(f"wrote {write_results(res, args.json)}")
+    return EXIT_OK
+
+
+def _has_gt(data: Path) -> bool:
+    from . import io
+
+    return any(io.read_sequence(s).has_gt for s in io.find_sequences(data))
+
+
+def _report_photometric(args: argparse.Namespace, predictor, show: bool | None, res: dict) -> int:
+    """Prints the gt-free table and writes ``--json`` (``res`` with a ``photometric`` entry, or that alone)."""
+    from .evaluate import evaluate_photometric, format_photometric_table, write_results
+
+    photo = evaluate_photometric(args.data, predictor, offsets=args.offsets, pose=args.pose, far_radius=args.far_radius,
+                                 limit=args.limit, progress=show)
+    print(format_photometric_table(photo))
+    print(f"photometric: {len(photo['per_image'])} images in {photo['seconds']:.1f} s (no gt read)")
+    if args.json is not None:
+        print(f"wrote {write_results({**res, 'photometric': photo} if res else photo, args.json)}")
     return EXIT_OK
 
 

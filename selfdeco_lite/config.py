@@ -163,6 +163,14 @@ class TrainConfig:
     device: str = _f("auto", "auto, cpu, cuda or cuda:N")
     log_every: int = _f(10, "steps between log rows")
     checkpoint_every: int = _f(100, "steps between checkpoints (one is also written at the end)")
+    select_frames: float = _f(0.0, "beyond the paper: keep this fraction of each training sequence's last frames out "
+                              "of training, score the weights on them at the start and every --select-every steps "
+                              "by how well their depth warps those frames' neighbours onto them (the photometric "
+                              "error, no gt read) and keep the best as RUN/best.pt; 0: off")
+    select_every: int = _f(100, "with --select-frames: steps between scores")
+    select_region: str = _f("all", "with --select-frames: the pixels scored: all, far (from every sparse point) or "
+                            "beyond (the sensor: above the top point of each column)",
+                            choices=("all", "far", "beyond"))
     val_every: int = _f(0, "steps between validations; 0: once per epoch")
     time_limit: float | None = _f(None, "seconds of training after which to stop and checkpoint (none: no limit)")
     progress: bool = _f(True, "progress bar", aliases=("--quiet",))
@@ -196,6 +204,11 @@ class TrainConfig:
             raise ValueError(f"holdout: expected fractions 0 <= LO <= HI < 1, got {self.holdout}")
         if self.holdout_top is not None and not 0 <= self.holdout_top[0] <= self.holdout_top[1] < 1:
             raise ValueError(f"holdout_top: expected fractions 0 <= LO <= HI < 1, got {self.holdout_top}")
+        if not 0 <= self.select_frames < 0.5 or self.select_every < 1:
+            raise ValueError(f"select_frames, select_every: expected a fraction in [0, 0.5) and a positive number of "
+                             f"steps, got {self.select_frames}, {self.select_every}")
+        if self.select_region not in ("all", "far", "beyond"):
+            raise ValueError(f"select_region: expected all, far or beyond, got {self.select_region!r}")
         if self.loss_scales is not None and self.loss_scales < 1:
             raise ValueError(f"loss_scales: expected a number of scales >= 1 or None, got {self.loss_scales}")
         if not 0 <= self.holdout_top_p <= 1:

@@ -44,6 +44,7 @@ from .metrics import (
     aggregate_metrics,
     aggregate_regions,
     depth_metrics,
+    photometric_regions,
     region_metrics,
     to_units,
     unit_labels,
@@ -51,8 +52,9 @@ from .metrics import (
 from .utils import markdown_table, progress_bar
 
 __all__ = ["Predictor", "make_predictor", "predict", "markdown_table", "kitti_interpolate_background",
-           "evaluate_folder", "evaluate_regions", "evaluate_nyuv2", "evaluate_kitti", "format_table",
-           "format_region_table", "REGION_LABELS", "write_results"]
+           "evaluate_folder", "evaluate_regions", "evaluate_photometric", "evaluate_nyuv2", "evaluate_kitti",
+           "format_table", "format_region_table", "format_photometric_table", "REGION_LABELS", "PHOTOMETRIC_LABELS",
+           "write_results"]
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], "np.ndarray | torch.Tensor"]
 
@@ -221,6 +223,47 @@ def evaluate_regions(predictors: dict[str, Predictor], data: str | Path, far_rad
     return out
 
 
+def evaluate_photometric(data: str | Path, predictor: Predictor, offsets: Sequence[int] = (-1, 1),
+                         pose: str = "pnp", pnp_method: str = "xfeat", far_radius: float = 5.0,
+                         limit: int | None = None, progress: bool | None = None) -> dict:
+    """The gt-free score (:func:`selfdeco_lite.metrics.photometric_regions`) of a predictor on every frame of the
+    sequence folders at or below ``data`` that has all its ``offsets`` sources; no gt is read, so it also ranks
+    models on a video that has none (e.g. checkpoints of one run on frames held out from its training).
+
+    Poses: ``"pnp"`` reads the folder's PnP cache (``python -m selfdeco_lite poses DATA`` first), ``"gt"`` its
+    ``poses.txt``. A frame whose pose failed scores on its other sources.
+
+    Returns:
+        ``{"protocol": "photometric", "predictor", "settings", "regions": {region: {"photometric": mean over the
+        images that have usable pixels there, "n_images"} or None}, "per_image": [{"sequence", "stem",
+        "regions": {region: value or None}}], "seconds"}``.
+    """
+    from .data import SequenceDataset
+
+    t0 = time.perf_counter()
+    ds = SequenceDataset(data, offsets=tuple(offsets), pose=pose, pnp_method=pnp_method, augment=None,
+                         cache_mb=0)
+    per_image = []
+    for n in progress_bar(range(len(ds))[:limit], desc="photometric", enabled=progress):
+        k, t = ds.items[n]
+        seq, item = ds.sequences[k], ds[n]
+        f = seq.frame(t)
+        depth = predict(predictor, f.rgb, f.sparse, seq.K)
+        reg = photometric_regions(torch.from_numpy(depth), item["rgb"], item["sources"], item["T_s_t"],
+                                  item["pose_valid"], item["K"], f.sparse, far_radius)
+        per_image.append({"sequence": seq.name, "stem": f.stem, "regions": reg})
+    if not per_image:
+        raise ValueError(f"{data}: nothing was scored")
+    regions: dict[str, dict | None] = {}
+    for r in REGIONS:
+        vals = [p["regions"][r] for p in per_image if p["regions"][r] is not None]
+        regions[r] = {"photometric": float(np.mean(vals)), "n_images": len(vals)} if vals else None
+    return {"protocol": "photometric", "predictor": _describe(predictor),
+            "settings": {"data": str(data), "offsets": [int(o) for o in offsets], "pose": pose,
+                         "pnp_method": pnp_method, "far_radius": far_radius},
+            "regions": regions, "per_image": per_image, "seconds": time.perf_counter() - t0}
+
+
 def evaluate_nyuv2(mat_path: str | Path, predictor: Predictor, split_path: str | Path | None = None,
                    samples: int = 500, seed: int = 0, size: str = "crop", max_depth: float = nyuv2.NYU_MAX_DEPTH,
                    clamp: bool = True, limit: int | None = None, indices: Sequence[int] | None = None,
@@ -312,6 +355,9 @@ def format_table(results: dict | Sequence[dict], names: Sequence[str] | None = N
 REGION_LABELS = {"all": "all gt", "far": "far from points", "beyond": "beyond the sensor"}
 """Column titles of :func:`format_region_table`."""
 
+PHOTOMETRIC_LABELS = {"all": "all pixels", "far": "far from points", "beyond": "beyond the sensor"}
+"""Column titles of :func:`format_photometric_table` (its regions need no gt)."""
+
 
 def format_region_table(results: dict | Sequence[dict], names: Sequence[str] | None = None, digits: int = 3) -> str:
     """A Markdown table of RMSE and MAE per region (results of ``evaluate_folder(..., regions=True)``), one row
@@ -326,6 +372,22 @@ def format_region_table(results: dict | Sequence[dict], names: Sequence[str] | N
     nan = float("nan")
     body = [[name, *(nan if r["regions"][g] is None else float(r["regions"][g][k]) for g in REGIONS
                      for k in ("rmse", "mae")),
+             0 if r["regions"]["beyond"] is None else r["regions"]["beyond"]["n_images"]]
+            for name, r in zip(names, rows)]
+    return markdown_table(body, digits=digits, header=head)
+
+
+def format_photometric_table(results: dict | Sequence[dict], names: Sequence[str] | None = None,
+                             digits: int = 4) -> str:
+    """A Markdown table of the gt-free photometric error per region (results of :func:`evaluate_photometric`),
+    one row per result."""
+    rows = [results] if isinstance(results, dict) else list(results)
+    if not rows or any(r.get("protocol") != "photometric" for r in rows):
+        raise ValueError("results: expected results of evaluate_photometric")
+    names = list(names) if names is not None else [r["predictor"] for r in rows]
+    head = ["method", *(f"photometric error, {PHOTOMETRIC_LABELS[g]}" for g in REGIONS), "images beyond"]
+    nan = float("nan")
+    body = [[name, *(nan if r["regions"][g] is None else r["regions"][g]["photometric"] for g in REGIONS),
              0 if r["regions"]["beyond"] is None else r["regions"]["beyond"]["n_images"]]
             for name, r in zip(names, rows)]
     return markdown_table(body, digits=digits, header=head)

@@ -29,8 +29,8 @@ import numpy as np
 import torch
 
 __all__ = ["METRIC_KEYS", "REGIONS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "sensor_top",
-           "beyond_sensor", "region_masks", "depth_metrics", "region_metrics", "aggregate_metrics",
-           "aggregate_regions", "to_units", "unit_labels"]
+           "beyond_sensor", "region_masks", "depth_metrics", "region_metrics", "photometric_regions",
+           "aggregate_metrics", "aggregate_regions", "to_units", "unit_labels"]
 
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae", "abs_rel", "delta1", "delta2", "delta3")
 """The metrics of one image, in this order in tables and JSON."""
@@ -187,6 +187,61 @@ def region_metrics(pred, gt, sparse, far_radius: float = 5.0, min_depth: float |
         g_r = np.where(mask, g, 0.0)
         has = valid_mask(g_r, min_depth, max_depth).any()
         out[name] = depth_metrics(pred, g_r, min_depth, max_depth) if has or name == "all" else None
+    return out
+
+
+def photometric_regions(depth: torch.Tensor, rgb: torch.Tensor, sources: torch.Tensor, T_s_t: torch.Tensor,
+                        pose_valid: torch.Tensor, K: torch.Tensor, sparse, far_radius: float = 5.0,
+                        alpha: float = 0.85) -> dict[str, float | None]:
+    """The gt-free score of one depth map: how well it warps the neighbouring views onto the target, per region.
+
+    .. math:: e(p) = \\min_{s \\,:\\, p \\text{ usable in } s}
+              L_{ph}\\big(I_t, I_s\\langle \\pi(K T_{s\\_t} D(p) K^{-1} p) \\rangle\\big)(p), \\qquad
+              E_R = \\frac{1}{|R \\cap U|} \\sum_{p \\in R \\cap U} e(p)
+
+    with ``L_ph`` the training's photometric error (:func:`selfdeco_lite.losses.photometric`, SSIM + L1 with
+    weight ``alpha``), the per-pixel minimum over the sources whose pose is valid and where the warp lands inside
+    the source (``U``: pixels usable in at least one source), and ``R`` a region of
+    :func:`region_masks` of the sparse input. No auto-mask: it depends on the depth map
+    being scored, and the score must compare depth maps on the same pixels. Lower is better; a depth map that
+    reproduces the views' geometry scores lower than one that does not, wherever the image has texture.
+
+    Args:
+        depth: (H, W) or (1, 1, H, W) metres, > 0 (a tensor or an array).
+        rgb: (3, H, W) target image in [0, 1].
+        sources: (S, 3, H, W) source images in [0, 1].
+        T_s_t: (S, 4, 4) target-to-source poses (metres); pose_valid: (S,) bool.
+        K: (3, 3) intrinsics at this size.
+        sparse: (H, W) the sparse input (metres, 0 = none): defines the regions.
+
+    Returns:
+        ``{region: mean error}`` for :data:`REGIONS`, ``None`` where no pixel of the region
+        is usable in any source.
+    """
+    from .losses import min_reprojection, photometric
+    from .warp import inverse_warp
+
+    d = torch.as_tensor(depth)
+    if d.shape not in (rgb.shape[-2:], (1, 1, *rgb.shape[-2:])):
+        raise ValueError(f"depth: expected (H, W) = {tuple(rgb.shape[-2:])} like rgb, got {tuple(d.shape)}")
+    d = d.to(rgb.dtype).reshape(1, 1, *rgb.shape[-2:])
+    if not bool((d > 0).all()) or not bool(torch.isfinite(d).all()):
+        raise ValueError("depth: expected positive, finite metres everywhere")
+    if sources.dim() != 4 or sources.shape[1:] != rgb.shape or T_s_t.shape != (sources.shape[0], 4, 4):
+        raise ValueError(f"sources / T_s_t: expected (S, 3, H, W) like rgb {tuple(rgb.shape)} and (S, 4, 4), got "
+                         f"{tuple(sources.shape)} and {tuple(T_s_t.shape)}")
+    target = rgb[None]
+    errors, valid = [], []
+    for s in range(sources.shape[0]):
+        warped, ok = inverse_warp(sources[s][None], d, T_s_t[s][None].to(rgb.dtype), K[None].to(rgb.dtype))
+        errors.append(photometric(warped, target, alpha))
+        valid.append(ok & bool(pose_valid[s]))
+    err = min_reprojection(errors, None, valid=valid).loss[0, 0]
+    usable = torch.stack(valid).any(0)[0, 0]
+    out: dict[str, float | None] = {}
+    for name, mask in region_masks(sparse, far_radius).items():
+        m = torch.from_numpy(mask) & usable
+        out[name] = float(err[m].mean()) if bool(m.any()) else None
     return out
 
 

@@ -354,6 +354,7 @@ class Trainer:
                                        with_gt=cfg.mode == "supervised", seed=cfg.seed, prior=cfg.prior,
                                        prior_reach=cfg.prior_reach, cache_mb=cfg.cache_mb,
                                        fresh_points=cfg.fresh_points, one_source=cfg.mode == "ma2019")
+        self.select_dataset = self._split_selection(pose) if cfg.select_frames > 0 else None
         self.val_dataset = None
         if cfg.val_data:
             self.val_dataset = SequenceDataset(cfg.val_data, offsets=cfg.offsets, size=cfg.size,
@@ -388,11 +389,14 @@ class Trainer:
         self.interrupted: str | None = None  # the signal that stopped the last fit(), if one did
         self._last_good: tuple[Path, int] | None = None  # (file, step) of this run's newest complete checkpoint
         self._at_path: tuple[int, int, int] | None = None  # (step, epoch, batch) of this run's checkpoint.pt
+        # --select-frames: the best score so far, the step of its weights (RUN/best.pt), the last step scored
+        self.select: dict | None = ({"best_score": math.inf, "best_step": None, "scored_step": None}
+                                    if self.select_dataset is not None else None)
         if resume:
             self._resume()
         elif self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
-            for name in ("log.csv", "val.csv", "curves.png"):  # a fresh run's logs start empty, never appended to
+            for name in ("log.csv", "val.csv", "select.csv", "curves.png", "best.pt"):  # a fresh run starts empty
                 (self.out / name).unlink(missing_ok=True)
             with io.atomic_write(self.out / "config.json") as tmp:
                 tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
@@ -464,7 +468,8 @@ class Trainer:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "density": self.density,
                 "scheduler": self.scheduler.state_dict(), "step": self.step, "epoch": self.epoch,
                 "batch_in_epoch": self.batch_in_epoch, "rng": _rng_state(),
-                "config": json.dumps(dataclasses.asdict(self.cfg)), "format": "selfdeco_lite/1"}
+                "config": json.dumps(dataclasses.asdict(self.cfg)), "format": "selfdeco_lite/1",
+                **({"select": dict(self.select)} if self.select is not None else {})}
 
     def save(self) -> None:
         """Write ``RUN/checkpoint.pt`` (rank 0) and keep the one before it as ``RUN/checkpoint.prev.pt``.
@@ -531,6 +536,8 @@ class Trainer:
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.step, self.epoch, self.batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
         self.density = ckpt.get("density")
+        if self.select is not None and "select" in ckpt:
+            self.select = dict(ckpt["select"])
         _set_rng_state(ckpt["rng"])
 
     # ------------------------------------------------------------------ one step
@@ -622,6 +629,7 @@ class Trainer:
         with _PauseOnSignal(self.pause_on_interrupt) as pause:
             try:
                 last, reason = self._train_loop(pause)
+                self._select()
                 self.save()
             except KeyboardInterrupt:
                 how = "a second interrupt" if pause.received else "an interrupt"
@@ -632,6 +640,10 @@ class Trainer:
                          f"{self.resume_hint} continues")
         elif self.rank == 0:
             self._plot()
+        if self.select is not None and self.select["best_step"] is not None:
+            self._notice(f"best weights by the photometric error on the selection frames: step "
+                         f"{self.select['best_step']} of {self.step} (score {self.select['best_score']:.5f}), "
+                         f"{self.best_path}")
         return {**last, "interrupted": self.interrupted is not None}
 
     def _train_loop(self, pause: _PauseOnSignal) -> tuple[dict, str | None]:
@@ -647,6 +659,8 @@ class Trainer:
         reason = None
         t_last, n_img = time.perf_counter(), 0
         t_start = t_last
+        if self.step == 0:
+            self._select()  # the untrained weights are a candidate too
         try:
             while self.step < self.total_steps:
                 self.dataset.set_epoch(self.epoch)
@@ -666,6 +680,8 @@ class Trainer:
                         bar.set_postfix(loss=f"{parts['loss']:.4f}", refresh=False)
                     if cfg.val_every and self.step % cfg.val_every == 0:
                         self._validate_and_log()
+                    if self.select is not None and self.step % cfg.select_every == 0:
+                        self._select()
                     if self.step % cfg.checkpoint_every == 0:
                         self.save()
                     end_of_epoch = self.batch_in_epoch >= self.steps_per_epoch
@@ -697,6 +713,75 @@ class Trainer:
             dist.all_reduce(code, op=dist.ReduceOp.MAX)
             reason = _STOP_REASONS[int(code.item())]
         return reason
+
+    # ------------------------------------------------------------------ choosing the weights without gt
+    def _split_selection(self, pose: str) -> SequenceDataset:
+        """``select_frames``: the last frames of each training sequence leave training (and so does every training
+        sample with one of them as a source) and become the frames the weights are scored on; returns them as a
+        dataset without augmentation."""
+        cfg, ds = self.cfg, self.dataset
+        cut = [len(seq) - max(1, round(cfg.select_frames * len(seq))) for seq in ds.sequences]
+        sel = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
+                              pnp_method=cfg.pnp_method, augment=None, seed=cfg.seed, prior=cfg.prior,
+                              prior_reach=cfg.prior_reach, cache_mb=0)
+        reach = max(cfg.offsets)
+        ds.items = [(k, t) for k, t in ds.items if t + reach < cut[k]]
+        sel.items = [(k, t) for k, t in sel.items if t >= cut[k]]
+        if not sel.items or not ds.items:
+            frames = sum(len(seq) for seq in ds.sequences)
+            raise ValueError(f"select_frames: {cfg.select_frames} of the {frames} training frames leaves "
+                             f"{len(ds.items)} training and {len(sel.items)} scoring samples with all sources "
+                             f"{cfg.offsets}; both must be more than 0")
+        return sel
+
+    @torch.no_grad()
+    def select_score(self) -> float:
+        """The gt-free score of the current weights on the ``select_frames`` frames: the mean over them of
+        :func:`selfdeco_lite.metrics.photometric_regions` on ``select_region`` (the network in eval mode, as it
+        predicts). Lower is better."""
+        from .metrics import photometric_regions
+
+        if self.select_dataset is None:
+            raise RuntimeError("select_score: the run has no selection frames (select_frames = 0)")
+        self.net.eval()
+        values = []
+        for i in range(len(self.select_dataset)):
+            it = self.select_dataset[i]
+            prior = it["prior"][None].to(self.device) if "prior" in it else None
+            depth = self.model(it["rgb"][None].to(self.device), it["sparse"][None].to(self.device), prior)["depth"]
+            reg = photometric_regions(depth[0, 0].float().cpu(), it["rgb"], it["sources"], it["T_s_t"],
+                                      it["pose_valid"], it["K"], it["sparse"][0].numpy())[self.cfg.select_region]
+            if reg is not None:
+                values.append(reg)
+        self.net.train()
+        if not values:
+            raise ValueError(f"select_region {self.cfg.select_region}: no scoring frame has a pixel there that a "
+                             "source sees (for sparse input without a top scan line, use all)")
+        return float(np.mean(values))
+
+    @property
+    def best_path(self) -> Path:
+        return self.out / "best.pt"
+
+    def _select(self) -> None:
+        """Score the current weights once per step; when they beat the best so far, write them to ``best.pt``
+        (atomically, in the format of ``checkpoint.pt``)."""
+        if self.select is None or self.select["scored_step"] == self.step:
+            return
+        score = self.select_score() if self.rank == 0 else math.nan
+        if score < self.select["best_score"]:
+            self.select.update(best_score=score, best_step=self.step, scored_step=self.step)
+            data = _serialise(self.state())
+            try:
+                with io.atomic_write(self.best_path) as tmp:
+                    tmp.write_bytes(data)
+            except OSError as e:
+                raise CheckpointError(_write_failure(self.best_path, len(data), e, self._last_good_text())) from None
+        self.select["scored_step"] = self.step
+        self._log("select.csv", {"step": self.step, "score": score, "best_step": self.select["best_step"],
+                                 "best_score": self.select["best_score"]})
+        if self.world > 1:
+            dist.barrier()
 
     def _validate_and_log(self, epoch: int | None = None) -> None:
         """Validation metrics to ``val.csv``; ``epoch`` is the (0-based) epoch just finished."""

@@ -1,0 +1,102 @@
+"""Choosing a run's weights without gt (``select_frames``): the split, the score, best.pt and exact resume.
+
+Tiny runs on the session's two synthetic rooms (5 frames each, 64x48): with ``select_frames = 0.4`` the last two
+frames of each room leave training, frame 3 of each is scored (frame 4 lacks its +1 source), and frame 1 of each
+trains (frame 2's +1 source is a scoring frame).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from selfdeco_lite import metrics
+from selfdeco_lite.predict import ModelPredictor
+from selfdeco_lite.train import Trainer, load_checkpoint, load_config
+
+
+def make_cfg(data, out, steps, **kw):
+    opts = dict(data=str(data), out=str(out), encoder="resnet18", width=0.125, batch_size=2, pose="gt",
+                progress=False, steps=steps, log_every=1, checkpoint_every=100, lr=1e-2, select_frames=0.4,
+                select_every=1)
+    return load_config(**{**opts, **kw})
+
+
+def read_rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_scoring_frames_never_train(synthetic_rooms, tmp_path):
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 1))
+    assert tr.dataset.items == [(0, 1), (1, 1)]
+    assert tr.select_dataset.items == [(0, 3), (1, 3)]
+    used = {(k, t + o) for k, t in tr.dataset.items for o in (0, *tr.cfg.offsets)}
+    assert not used & {(k, t) for k in (0, 1) for t in (3, 4)}  # neither as a target nor as a source
+    assert len(tr.sampler) == 2
+    plain = Trainer(make_cfg(synthetic_rooms, tmp_path / "plain", 1, select_frames=0.0))
+    assert plain.select_dataset is None and len(plain.dataset.items) == 6
+
+
+def test_best_pt_holds_the_weights_of_the_best_scored_step(synthetic_rooms, tmp_path):
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 5))
+    tr.fit()
+    rows = read_rows(tmp_path / "run" / "select.csv")
+    assert [int(r["step"]) for r in rows] == [0, 1, 2, 3, 4, 5]
+    scores = [float(r["score"]) for r in rows]
+    best = int(np.argmin(scores))
+    assert tr.select["best_step"] == best and tr.select["best_score"] == pytest.approx(min(scores))
+    assert len(set(scores)) > 1  # the weights changed what they predict
+    ckpt = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert ckpt["step"] == best
+    # scoring the loaded best weights again gives the logged score (the score is a function of the weights)
+    tr.model.load_state_dict(ckpt["model"])
+    assert tr.select_score() == pytest.approx(min(scores), rel=1e-6)
+    # best.pt loads as a model like checkpoint.pt does, with those weights
+    loaded = ModelPredictor(tmp_path / "run" / "best.pt").model.state_dict()
+    assert all(torch.equal(loaded[k], ckpt["model"][k]) for k in loaded)
+
+
+def test_the_score_is_the_photometric_error_of_the_prediction(synthetic_rooms, tmp_path):
+    """select_score = the mean over the scoring frames of metrics.photometric_regions of the network's depth."""
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 1))
+    tr.model.eval()
+    values = []
+    for i in range(len(tr.select_dataset)):
+        it = tr.select_dataset[i]
+        with torch.no_grad():
+            depth = tr.model(it["rgb"][None], it["sparse"][None], it.get("prior"))["depth"][0, 0]
+        values.append(metrics.photometric_regions(depth, it["rgb"], it["sources"], it["T_s_t"], it["pose_valid"],
+                                                   it["K"], it["sparse"][0].numpy())["all"])
+    assert tr.select_score() == pytest.approx(float(np.mean(values)), rel=1e-6)
+
+
+def test_resume_keeps_the_best_and_reaches_the_same_choice(synthetic_rooms, tmp_path):
+    a = Trainer(make_cfg(synthetic_rooms, tmp_path / "A", 3))
+    a.fit()
+    a = Trainer(make_cfg(synthetic_rooms, tmp_path / "A", 6), resume=True)
+    assert a.select["scored_step"] == 3 and a.select["best_score"] < math.inf
+    a.fit()
+    b = Trainer(make_cfg(synthetic_rooms, tmp_path / "B", 6))
+    b.fit()
+    assert a.select == b.select
+    ra, rb = read_rows(tmp_path / "A" / "select.csv"), read_rows(tmp_path / "B" / "select.csv")
+    assert ra == rb and len(ra) == 7
+    wa, wb = load_checkpoint(tmp_path / "A" / "best.pt")["model"], load_checkpoint(tmp_path / "B" / "best.pt")["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wb)
+
+
+def test_bad_selection_settings_are_refused(synthetic_rooms, tmp_path):
+    with pytest.raises(ValueError, match="select_frames"):
+        make_cfg(synthetic_rooms, tmp_path / "r", 1, select_frames=0.5)
+    with pytest.raises(ValueError, match="select_region"):
+        make_cfg(synthetic_rooms, tmp_path / "r", 1, select_region="sky")
+    with pytest.raises(ValueError, match="leaves 4 training and 0 scoring samples"):
+        Trainer(make_cfg(synthetic_rooms, tmp_path / "r", 1, select_frames=0.2))
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "r2", 1, select_frames=0.0))
+    with pytest.raises(RuntimeError, match="no selection frames"):
+        tr.select_score()
