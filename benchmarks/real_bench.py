@@ -21,7 +21,8 @@ measured pixel of their column). Each region's RMSE is divided by the **best** c
 region (nearest, linear, IP-Basic), and by its lambda_p = 0 ablation's where that was run (``<run>-no-photo`` when it
 is in the table, else ``no-photo``). Seeds give mean +- standard deviation. Finished runs are kept
 (``OUT/<run>_s<seed>/result.json``) and reused, so an interrupted benchmark continues where it stopped; ``--fresh``
-retrains.
+retrains. A run that chooses its weights without gt (``select_frames``: the ``select`` levers) is scored with the
+weights it chose (``RUN/best.pt``, ``best_step`` in its result).
 
 Every run is also scored on the frames it trained on (``fit_*`` keys, a second table): training never reads their
 gt, so this measures what the self-supervised objective taught the network about those very frames, next to what
@@ -69,7 +70,9 @@ RUNS: dict[str, dict] = {
     "holdout-top-own-res": {"holdout_top": (0.0, 0.6), "photo_full_res": False},
     "holdout-top-offsets-1-3": {"holdout_top": (0.0, 0.6), "offsets": (-3, -1, 1, 3)},
     "select": {"select_frames": 0.1},
-    "holdout-top-select": {"holdout_top": (0.0, 0.6), "select_frames": 0.1},
+    "ema": {"ema_decay": 0.99},
+    "select-ema": {"select_frames": 0.1, "ema_decay": 0.99},
+    "holdout-top-select-ema": {"holdout_top": (0.0, 0.6), "select_frames": 0.1, "ema_decay": 0.99},
     "lambda-d-3e-2": {"lambda_d": 3e-2},
     "nearest-prior": {"prior": "nearest"},
     "no-full-res": {"full_res": False},

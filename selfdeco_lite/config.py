@@ -168,6 +168,10 @@ class TrainConfig:
                               "by how well their depth warps those frames' neighbours onto them (the photometric "
                               "error, no gt read) and keep the best as RUN/best.pt; 0: off")
     select_every: int = _f(100, "with --select-frames: steps between scores")
+    ema_decay: float | None = _f(None, "beyond the paper: also keep an exponential moving average of the weights and "
+                                 "BatchNorm statistics, a <- d a + (1 - d) w after every step from the first one on "
+                                 "(0.99: about the last 100 steps); it is what predicts from the checkpoint and what "
+                                 "--select-frames scores; none: off")
     select_region: str = _f("all", "with --select-frames: the pixels scored: all, far (from every sparse point) or "
                             "beyond (the sensor: above the top point of each column)",
                             choices=("all", "far", "beyond"))
@@ -207,6 +211,8 @@ class TrainConfig:
         if not 0 <= self.select_frames < 0.5 or self.select_every < 1:
             raise ValueError(f"select_frames, select_every: expected a fraction in [0, 0.5) and a positive number of "
                              f"steps, got {self.select_frames}, {self.select_every}")
+        if self.ema_decay is not None and not 0 < self.ema_decay < 1:
+            raise ValueError(f"ema_decay: expected a decay in (0, 1) or none, got {self.ema_decay}")
         if self.select_region not in ("all", "far", "beyond"):
             raise ValueError(f"select_region: expected all, far or beyond, got {self.select_region!r}")
         if self.loss_scales is not None and self.loss_scales < 1:

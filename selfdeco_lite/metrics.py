@@ -19,6 +19,10 @@ over images** of the per-image values (:func:`aggregate_metrics`, the KITTI devk
 not the value over all pixels pooled; the two differ (pooling lets the pixel-rich images dominate).
 :func:`to_units` converts for reporting: KITTI reports mm and 1/km, NYUv2 metres; both give delta
 in percent (unit systems ``"mm"`` and ``"m"``, :data:`UNITS`).
+
+:func:`photometric_regions` scores a depth map without gt: the photometric error of the neighbouring views
+warped onto the target with it, per region -- the training's own signal, used to compare models (or one run's
+weights over time) on frames that have no gt.
 """
 
 from __future__ import annotations

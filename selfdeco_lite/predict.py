@@ -25,7 +25,8 @@ __all__ = ["load_model", "ModelPredictor", "load_predictor"]
 
 def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu") -> torch.nn.Module:
     """The trained network of a checkpoint (a path, or a dict from :func:`load_checkpoint`), in eval mode
-    on ``device``."""
+    on ``device``: its moving-average weights when it has them (``ema``, ``TrainConfig.ema_decay``), else its
+    weights."""
     ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint, map_location=device)
     source = "checkpoint" if isinstance(checkpoint, dict) else str(checkpoint)
     saved = check_config_version(json.loads(ckpt["config"]), source)
@@ -34,7 +35,7 @@ def load_model(checkpoint: str | Path | dict, device: str | torch.device = "cpu"
         if getattr(cfg, key) is not None:
             setattr(cfg, key, tuple(getattr(cfg, key)))
     model = build_model(cfg)
-    model.load_state_dict(ckpt["model"])
+    model.load_state_dict(ckpt["ema"] if ckpt.get("ema") is not None else ckpt["model"])
     return model.to(device).eval()
 
 

@@ -139,14 +139,16 @@ def evaluate_rooms(predictors: dict, data: str | Path, far_radius: float = RECIP
 
 
 def export(checkpoint: str | Path, out: str | Path = WEIGHTS) -> Path:
-    """Write a trainer checkpoint's network as float16 weights + config (no optimiser state), atomically.
+    """Write a trainer checkpoint's network (its moving average when it has one, as it predicts) as float16
+    weights + config (no optimiser state), atomically.
 
     :func:`selfdeco_lite.predict.load_model` reads it like any checkpoint (weights cast back to float32).
     """
     from .train import load_checkpoint
 
     ckpt = load_checkpoint(checkpoint)
-    half = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    weights = ckpt["ema"] if ckpt.get("ema") is not None else ckpt["model"]
+    half = {k: v.half() if v.is_floating_point() else v for k, v in weights.items()}
     payload = {"model": half, "config": ckpt["config"], "density": ckpt.get("density"), "step": ckpt["step"],
                "format": "selfdeco_lite/1", "dtype": "float16"}
     out = Path(out)

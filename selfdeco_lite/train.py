@@ -377,6 +377,8 @@ class Trainer:
 
         self.model = build_model(cfg, say=print if self.rank == 0 and not resume else None).to(self.device)
         self.net = self.model
+        # ema_decay: the averaged copy (built at the first step, from its weights)
+        self.ema_model: torch.nn.Module | None = None
         if self.world > 1:
             self.net = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
@@ -469,7 +471,8 @@ class Trainer:
                 "scheduler": self.scheduler.state_dict(), "step": self.step, "epoch": self.epoch,
                 "batch_in_epoch": self.batch_in_epoch, "rng": _rng_state(),
                 "config": json.dumps(dataclasses.asdict(self.cfg)), "format": "selfdeco_lite/1",
-                **({"select": dict(self.select)} if self.select is not None else {})}
+                **({"select": dict(self.select)} if self.select is not None else {}),
+                **({"ema": self.ema_model.state_dict()} if self.ema_model is not None else {})}
 
     def save(self) -> None:
         """Write ``RUN/checkpoint.pt`` (rank 0) and keep the one before it as ``RUN/checkpoint.prev.pt``.
@@ -538,6 +541,9 @@ class Trainer:
         self.density = ckpt.get("density")
         if self.select is not None and "select" in ckpt:
             self.select = dict(ckpt["select"])
+        if self.cfg.ema_decay is not None and "ema" in ckpt:
+            self.ema_model = self._new_ema()
+            self.ema_model.load_state_dict(ckpt["ema"])
         _set_rng_state(ckpt["rng"])
 
     # ------------------------------------------------------------------ one step
@@ -589,20 +595,46 @@ class Trainer:
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
+        if self.cfg.ema_decay is not None:
+            self._update_ema()
         return {k: float(v) for k, v in parts.items()}
+
+    def _new_ema(self) -> torch.nn.Module:
+        import copy
+
+        ema = copy.deepcopy(self.model).eval()
+        for p in ema.parameters():
+            p.requires_grad_(False)
+        return ema
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        """``a <- d a + (1 - d) w`` for every floating-point entry of the state (weights and BatchNorm statistics),
+        a copy for the others (BatchNorm's step counters); the first call starts ``a`` at the current weights."""
+        if self.ema_model is None:
+            self.ema_model = self._new_ema()
+            return
+        d = self.cfg.ema_decay
+        for a, w in zip(self.ema_model.state_dict().values(), self.model.state_dict().values()):
+            if a.is_floating_point():
+                a.mul_(d).add_(w, alpha=1 - d)
+            else:
+                a.copy_(w)
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()
     def validate(self) -> dict:
-        """Mean per-image depth metrics on ``val_data`` (metres)."""
+        """Mean per-image depth metrics on ``val_data`` (metres), of the weights that predict from the checkpoint
+        (the moving average with ``ema_decay``)."""
         from .metrics import aggregate_metrics, depth_metrics
 
+        net = self.ema_model if self.ema_model is not None else self.model
         self.net.eval()
         per_image = []
         for i in range(len(self.val_dataset)):
             item = self.val_dataset[i]
             prior = item["prior"][None].to(self.device) if "prior" in item else None
-            pred = self.model(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device), prior)["depth"]
+            pred = net(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device), prior)["depth"]
             per_image.append(depth_metrics(pred[0, 0].cpu(), item["gt"][0], min_depth=self.cfg.min_depth,
                                            max_depth=self.cfg.max_depth))
         return aggregate_metrics(per_image)
@@ -738,17 +770,18 @@ class Trainer:
     def select_score(self) -> float:
         """The gt-free score of the current weights on the ``select_frames`` frames: the mean over them of
         :func:`selfdeco_lite.metrics.photometric_regions` on ``select_region`` (the network in eval mode, as it
-        predicts). Lower is better."""
+        predicts; its moving average with ``ema_decay``). Lower is better."""
         from .metrics import photometric_regions
 
         if self.select_dataset is None:
             raise RuntimeError("select_score: the run has no selection frames (select_frames = 0)")
+        net = self.ema_model if self.ema_model is not None else self.model
         self.net.eval()
         values = []
         for i in range(len(self.select_dataset)):
             it = self.select_dataset[i]
             prior = it["prior"][None].to(self.device) if "prior" in it else None
-            depth = self.model(it["rgb"][None].to(self.device), it["sparse"][None].to(self.device), prior)["depth"]
+            depth = net(it["rgb"][None].to(self.device), it["sparse"][None].to(self.device), prior)["depth"]
             reg = photometric_regions(depth[0, 0].float().cpu(), it["rgb"], it["sources"], it["T_s_t"],
                                       it["pose_valid"], it["K"], it["sparse"][0].numpy())[self.cfg.select_region]
             if reg is not None:
@@ -771,7 +804,7 @@ class Trainer:
         score = self.select_score() if self.rank == 0 else math.nan
         if score < self.select["best_score"]:
             self.select.update(best_score=score, best_step=self.step, scored_step=self.step)
-            data = _serialise(self.state())
+            data = _serialise(self.state())  # with ema_decay, load_model predicts with its "ema" entry
             try:
                 with io.atomic_write(self.best_path) as tmp:
                     tmp.write_bytes(data)

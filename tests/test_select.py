@@ -100,3 +100,54 @@ def test_bad_selection_settings_are_refused(synthetic_rooms, tmp_path):
     tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "r2", 1, select_frames=0.0))
     with pytest.raises(RuntimeError, match="no selection frames"):
         tr.select_score()
+
+
+# ----------------------------------------------------------------------------- the moving average of the weights
+
+
+def test_ema_averages_every_step_and_is_what_predicts(synthetic_rooms, tmp_path):
+    d = 0.5
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 1, select_frames=0.0, ema_decay=d))
+    tr.fit()
+    first = {k: v.clone() for k, v in tr.model.state_dict().items()}
+    assert all(torch.equal(first[k], v) for k, v in tr.ema_model.state_dict().items())  # starts at step 1's weights
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 2, select_frames=0.0, ema_decay=d), resume=True)
+    tr.fit()
+    w2 = tr.model.state_dict()
+    ema = tr.ema_model.state_dict()
+    for k, v in ema.items():
+        want = d * first[k] + (1 - d) * w2[k] if v.is_floating_point() else w2[k]
+        torch.testing.assert_close(v, want, rtol=0, atol=1e-6)
+    assert any(not torch.equal(ema[k], w2[k]) for k in ema if ema[k].is_floating_point())
+    # the checkpoint predicts with the average, and export keeps it
+    from selfdeco_lite import pretrained
+
+    loaded = ModelPredictor(tmp_path / "run" / "checkpoint.pt").model.state_dict()
+    assert all(torch.equal(loaded[k], ema[k]) for k in loaded)
+    half = torch.load(pretrained.export(tmp_path / "run" / "checkpoint.pt", tmp_path / "w.pt"), weights_only=True)
+    assert all(torch.equal(half["model"][k].float(), ema[k].half().float()) for k in ema if ema[k].is_floating_point())
+
+
+def test_with_ema_the_average_is_scored_and_kept(synthetic_rooms, tmp_path):
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 3, ema_decay=0.9))
+    tr.fit()
+    rows = read_rows(tmp_path / "run" / "select.csv")
+    best = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert best["step"] == tr.select["best_step"]
+    tr.ema_model.load_state_dict(best["ema"])
+    assert tr.select_score() == pytest.approx(min(float(r["score"]) for r in rows), rel=1e-6)
+    # resumed with the average, the run continues exactly
+    b = Trainer(make_cfg(synthetic_rooms, tmp_path / "B", 2, ema_decay=0.9))
+    b.fit()
+    b = Trainer(make_cfg(synthetic_rooms, tmp_path / "B", 3, ema_decay=0.9), resume=True)
+    b.fit()
+    c = Trainer(make_cfg(synthetic_rooms, tmp_path / "C", 3, ema_decay=0.9))
+    c.fit()
+    eb, ec = b.ema_model.state_dict(), c.ema_model.state_dict()
+    assert all(torch.equal(eb[k], ec[k]) for k in ec)
+    assert read_rows(tmp_path / "B" / "select.csv") == read_rows(tmp_path / "C" / "select.csv")
+
+
+def test_ema_decay_out_of_range_is_refused(synthetic_rooms, tmp_path):
+    with pytest.raises(ValueError, match="ema_decay"):
+        make_cfg(synthetic_rooms, tmp_path / "r", 1, ema_decay=1.0)
