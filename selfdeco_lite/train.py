@@ -628,16 +628,19 @@ class Trainer:
         (the moving average with ``ema_decay``)."""
         from .metrics import aggregate_metrics, depth_metrics
 
+        per_image = [depth_metrics(pred[0, 0].cpu(), item["gt"][0], min_depth=self.cfg.min_depth,
+                                   max_depth=self.cfg.max_depth) for item, pred in self._predict(self.val_dataset)]
+        return aggregate_metrics(per_image)
+
+    def _predict(self, dataset: SequenceDataset) -> Iterator[tuple[dict, torch.Tensor]]:
+        """``(item, (1, 1, H, W) depth)`` for every item of ``dataset``: the network in eval mode, with the weights
+        that predict from the checkpoint (the moving average with ``ema_decay``). Call it without gradients."""
         net = self.ema_model if self.ema_model is not None else self.model
         self.net.eval()
-        per_image = []
-        for i in range(len(self.val_dataset)):
-            item = self.val_dataset[i]
+        for i in range(len(dataset)):
+            item = dataset[i]
             prior = item["prior"][None].to(self.device) if "prior" in item else None
-            pred = net(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device), prior)["depth"]
-            per_image.append(depth_metrics(pred[0, 0].cpu(), item["gt"][0], min_depth=self.cfg.min_depth,
-                                           max_depth=self.cfg.max_depth))
-        return aggregate_metrics(per_image)
+            yield item, net(item["rgb"][None].to(self.device), item["sparse"][None].to(self.device), prior)["depth"]
 
     # ------------------------------------------------------------------ loop
     def _loader(self) -> torch.utils.data.DataLoader:
@@ -775,13 +778,8 @@ class Trainer:
 
         if self.select_dataset is None:
             raise RuntimeError("select_score: the run has no selection frames (select_frames = 0)")
-        net = self.ema_model if self.ema_model is not None else self.model
-        self.net.eval()
         values = []
-        for i in range(len(self.select_dataset)):
-            it = self.select_dataset[i]
-            prior = it["prior"][None].to(self.device) if "prior" in it else None
-            depth = net(it["rgb"][None].to(self.device), it["sparse"][None].to(self.device), prior)["depth"]
+        for it, depth in self._predict(self.select_dataset):
             reg = photometric_regions(depth[0, 0].float().cpu(), it["rgb"], it["sources"], it["T_s_t"],
                                       it["pose_valid"], it["K"], it["sparse"][0].numpy())[self.cfg.select_region]
             if reg is not None:
