@@ -238,7 +238,7 @@ def evaluate_photometric(data: str | Path, predictor: Predictor, offsets: Sequen
         images that have usable pixels there, "n_images"} or None}, "per_image": [{"sequence", "stem",
         "regions": {region: value or None}}], "seconds"}``.
     """
-    from .data import SequenceDataset
+    from .data import SequenceDataset, _read_image
 
     t0 = time.perf_counter()
     ds = SequenceDataset(data, offsets=tuple(offsets), pose=pose, pnp_method=pnp_method, augment=None,
@@ -247,11 +247,11 @@ def evaluate_photometric(data: str | Path, predictor: Predictor, offsets: Sequen
     for n in progress_bar(range(len(ds))[:limit], desc="photometric", enabled=progress):
         k, t = ds.items[n]
         seq, item = ds.sequences[k], ds[n]
-        f = seq.frame(t)
-        depth = predict(predictor, f.rgb, f.sparse, seq.K)
+        sparse = _read_image(seq, t, "sparse")  # the stored input, as predict() gets it elsewhere; never gt/
+        depth = predict(predictor, _read_image(seq, t, "rgb"), sparse, seq.K)
         reg = photometric_regions(torch.from_numpy(depth), item["rgb"], item["sources"], item["T_s_t"],
-                                  item["pose_valid"], item["K"], f.sparse, far_radius)
-        per_image.append({"sequence": seq.name, "stem": f.stem, "regions": reg})
+                                  item["pose_valid"], item["K"], sparse, far_radius)
+        per_image.append({"sequence": seq.name, "stem": seq.stems[t], "regions": reg})
     if not per_image:
         raise ValueError(f"{data}: nothing was scored")
     regions: dict[str, dict | None] = {}
