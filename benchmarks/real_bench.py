@@ -21,8 +21,9 @@ measured pixel of their column). Each region's RMSE is divided by the **best** c
 region (nearest, linear, IP-Basic), and by its lambda_p = 0 ablation's where that was run (``<run>-no-photo`` when it
 is in the table, else ``no-photo``). Seeds give mean +- standard deviation. Finished runs are kept
 (``OUT/<run>_s<seed>/result.json``) and reused, so an interrupted benchmark continues where it stopped; ``--fresh``
-retrains. A run that chooses its weights without gt (``select_frames``: the ``select`` levers) is scored with the
-weights it chose (``RUN/best.pt``, ``best_step`` in its result).
+retrains. A run that chooses its weights without gt (``select_frames``, on in the CPU recipe) is scored with the
+weights it chose (``RUN/best.pt``, ``best_step`` in its result); ``last-weights`` and ``--set select_frames=0
+ema_decay=null`` score the last step's weights instead.
 
 Every run is also scored on the frames it trained on (``fit_*`` keys, a second table): training never reads their
 gt, so this measures what the self-supervised objective taught the network about those very frames, next to what
@@ -69,10 +70,10 @@ RUNS: dict[str, dict] = {
     "holdout-top-1-scale-no-photo": {"holdout_top": (0.0, 0.6), "loss_scales": 1, "lambda_p": 0.0},
     "holdout-top-own-res": {"holdout_top": (0.0, 0.6), "photo_full_res": False},
     "holdout-top-offsets-1-3": {"holdout_top": (0.0, 0.6), "offsets": (-3, -1, 1, 3)},
-    "select": {"select_frames": 0.1},
-    "ema": {"ema_decay": 0.99},
-    "select-ema": {"select_frames": 0.1, "ema_decay": 0.99},
-    "holdout-top-select-ema": {"holdout_top": (0.0, 0.6), "select_frames": 0.1, "ema_decay": 0.99},
+    "last-weights": {"select_frames": 0.0, "ema_decay": None},
+    "select": {"ema_decay": None},
+    "ema": {"select_frames": 0.0},
+    "holdout-top-last-weights": {"holdout_top": (0.0, 0.6), "select_frames": 0.0, "ema_decay": None},
     "lambda-d-3e-2": {"lambda_d": 3e-2},
     "nearest-prior": {"prior": "nearest"},
     "no-full-res": {"full_res": False},
@@ -115,8 +116,7 @@ def run_name(name: str, args: argparse.Namespace) -> str:
 def predictor(run: Path) -> ModelPredictor:
     """A run's model (``best.pt`` when it chose its weights, ``select_frames``; else its last ones), its network at
     its training size (``--size``), its depth at the frames' own size."""
-    best = run / "best.pt"
-    return ModelPredictor(best if best.is_file() else run / "checkpoint.pt", size="train")
+    return ModelPredictor(train.kept_weights(run), size="train")
 
 
 def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argparse.Namespace, extra: dict) -> dict:

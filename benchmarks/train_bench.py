@@ -241,7 +241,7 @@ def main() -> None:
                                 steps=10**9, checkpoint_every=10**9, **recipe)
         tr = train.Trainer(cfg)
         tr.fit()
-        res = evaluate.evaluate_folder(val, ModelPredictor(tmp / variant / "checkpoint.pt"), progress=False)
+        res = evaluate.evaluate_folder(val, ModelPredictor(train.kept_weights(tmp / variant)), progress=False)
         rows.append({"method": f"SelfDeco {variant}", "img/s (160x120)": f"{speed:.2f}", "steps": tr.step,
                      **{k: res["mean"][k] for k in keys}})
         print(rows[-1], flush=True)

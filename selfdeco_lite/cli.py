@@ -353,7 +353,7 @@ def _run_train(args: argparse.Namespace) -> int:
                              out=str(args.out), **given)
     print(f"recipe: {cfg.recipe} ({cfg.encoder} x{cfg.width:g}, {cfg.variant}, prior {cfg.prior or 'none'}, "
           f"lr {cfg.lr:g}, batch {cfg.batch_size}, device {cfg.device})", flush=True)
-    from .train import NonFiniteLossError, train
+    from .train import NonFiniteLossError, kept_weights, train
 
     try:
         last = train(cfg, resume=args.resume, resume_hint="`--resume`")
@@ -362,7 +362,9 @@ def _run_train(args: argparse.Namespace) -> int:
         return EXIT_NONFINITE
     if last["interrupted"]:
         return EXIT_INTERRUPTED
-    print(f"done: step {last.get('step', '?')}, checkpoint {Path(cfg.out) / 'checkpoint.pt'}")
+    kept = kept_weights(cfg.out)
+    print(f"done: step {last.get('step', '?')}, checkpoint {Path(cfg.out) / 'checkpoint.pt'}"
+          + (f"; predict with the chosen weights, {kept}" if kept.name == "best.pt" else ""))
     return EXIT_OK
 
 

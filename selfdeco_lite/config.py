@@ -231,7 +231,8 @@ class TrainConfig:
 
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
                         lr_halve_every=400, prior="linear", outside_bound=1.0, prior_reach=0.0, holdout=None,
-                        holdout_top=None, lambda_d=1e-3, offsets=(-1, 1), log_every=10, imagenet_weights=None)
+                        holdout_top=None, lambda_d=1e-3, offsets=(-1, 1), log_every=10, imagenet_weights=None,
+                        select_frames=0.1, ema_decay=0.99)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
@@ -240,8 +241,11 @@ the fill interpolates, and by at most e outside it too, where the fill only extr
 (``prior``, ``prior_bound``, ``outside_bound``; ``prior_reach = 0``: the bare hull). A wider bound outside,
 e^3, let single seeds push dark or textureless regions beyond the sensor to the depth cap (measured in
 ``benchmarks/README.md``). The untrained
-network is the fill, and training improves on it. The paper's recipe (the :class:`TrainConfig` defaults)
-stays the one for GPUs."""
+network is the fill, and training improves on it. It also chooses its weights without gt: the last 10 % of each
+sequence's frames stay out of training, a moving average of the weights (``ema_decay = 0.99``) is scored on them
+every 100 steps by the photometric error of their neighbours warped with its depth, and the best goes to
+``RUN/best.pt`` (``select_frames``; on the real indoor video the last step's weights scatter from seed to seed, the
+chosen ones do not). The paper's recipe (the :class:`TrainConfig` defaults) stays the one for GPUs."""
 
 RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
 """Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""

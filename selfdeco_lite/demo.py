@@ -6,7 +6,8 @@ PnP-RANSAC, cached -> self-supervised training of the full model on the CPU -> e
 trained model and the classical baselines on the held-out sequences -> figures. Under ``OUT``::
 
     OUT/data/{train,val}/seq_*/   sequence folders (+ the PnP pose cache)
-    OUT/run/                      checkpoint.pt, config.json, log.csv, curves.png
+    OUT/run/                      checkpoint.pt, best.pt (the weights it chose: evaluated), config.json, log.csv,
+                                  select.csv, curves.png
     OUT/figures/*.png             inputs, prediction vs baselines vs ground truth, their errors, training curves
     OUT/metrics.md                the metrics tables (also metrics.json)
 """
@@ -135,7 +136,7 @@ def _prediction_figures(val_dir: Path, predictors: dict, index: int = 4):
 def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int = DEMO_TRAIN_STEPS) -> dict:
     """Run every stage end to end; returns the metrics written to ``out/metrics.json``."""
     from .predict import ModelPredictor
-    from .train import Trainer, load_config
+    from .train import Trainer, kept_weights, load_config
 
     out = Path(out)
     t_start = time.perf_counter()
@@ -178,7 +179,7 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     train_s = time.perf_counter() - t0
 
     _log(progress, "[6/7] evaluation on the held-out sequences: the trained model and the classical baselines")
-    predictors = {"SelfDeco (self-supervised)": ModelPredictor(run / "checkpoint.pt"),
+    predictors = {"SelfDeco (self-supervised)": ModelPredictor(kept_weights(run)),
                   "nearest fill": make_predictor(baseline="nn"),
                   "linear fill (the prior)": make_predictor(baseline="linear"),
                   "IP-Basic": make_predictor(baseline="ipbasic", max_depth=synthetic.DEFAULT_MAX_DEPTH)}
@@ -200,8 +201,11 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     figs.append(viz.save_figure(error_fig, out / "figures" / "prediction_errors.png"))
     figs.append(viz.save_figure(viz.training_curves(run / "log.csv"), out / "figures" / "training_curves.png"))
 
+    chosen = trainer.select["best_step"] if trainer.select is not None else None
+    weights = "the moving average of the weights" if cfg.ema_decay is not None else "the weights"
     metrics = {"sequences": rows, "poses": poses, "training": {"steps": trainer.step, "seconds": train_s,
-               "images_per_s": trainer.step * cfg.batch_size / max(train_s, 1e-9)}, "evaluation": evals,
+               "images_per_s": trainer.step * cfg.batch_size / max(train_s, 1e-9), "chosen_step": chosen},
+               "evaluation": evals,
                "synth_seconds": synth_s, "total_seconds": time.perf_counter() - t_start,
                "figures": [str(f.relative_to(out)) for f in figs]}
     with io.atomic_write(out / "metrics.json") as tmp:
@@ -211,6 +215,8 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
           "ground-truth depth and pose, without warping, and with a constant 1 m depth.", "",
           "## Relative poses (XFeat + PnP-RANSAC, training sequences, against poses.txt)", "", _table([poses]), "",
           f"## Training: {trainer.step} steps in {train_s:.0f} s on the CPU", "",
+          *([f"Evaluated: {weights} at step {chosen}, chosen by the photometric error of the last frames of each",
+             "training sequence, which training never read (no gt read either).", ""] if chosen is not None else []),
           "## Depth completion on the held-out sequences (metres, delta1 in %, mean over images)", "",
           _table(evals), "",
           "`rmse_far`: pixels farther than 5 px from every LiDAR point; `rmse_beyond` / `mae_beyond`: pixels",

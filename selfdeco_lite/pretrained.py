@@ -52,8 +52,9 @@ RECIPE: dict = {
     "eval": {"sequences": 3, "frames": 12, "seed": 900},
     "steps": 3000,
     "seed": 0,
-    # on top of train.CPU_RECIPE: a slower learning-rate decay for a 3000-step run (400 suits 200-1500 steps)
-    "overrides": {"lr_halve_every": 1000},
+    # on top of train.CPU_RECIPE: a slower learning-rate decay for a 3000-step run (400 suits 200-1500 steps);
+    # every frame trains and the last weights ship (a fixed step count; the card records what they score)
+    "overrides": {"lr_halve_every": 1000, "select_frames": 0.0, "ema_decay": None},
     "far_radius": 5.0,
 }
 """Everything that defines the shipped synthetic model: image size, data seeds, steps, overrides of the CPU recipe."""
@@ -67,13 +68,16 @@ REAL_RECIPE: dict = {
     "source": "hololens_train: frames 0-279 of DeepVideoMVS's HoloLens sequence 000 at 270x180 (MIT)",
     "train_frames": [0, 210], "val_frames": [210, 280],  # [start, stop) of the source's frames
     "lidar": {"beams": 16, "elevation": [-31.0, -1.0], "column_step": 2},  # sparsify --pattern lidar
-    "steps": 1600, "seed": 0, "overrides": {"holdout_top": (0.0, 0.6)}, "far_radius": 5.0,
+    "steps": 1600, "seed": 0, "overrides": {"holdout_top": (0.0, 0.6), "select_frames": 0.0, "ema_decay": None},
+    "far_radius": 5.0,
 }
 """Everything that defines the shipped real model: the split, the LiDAR pattern, steps, seed, CPU-recipe overrides.
 ``holdout_top``: the top of each sample's scan is hidden from the network's input during training (the
 ``benchmarks/real_bench.py`` lever ``holdout-top``, which carries over to frames the model never saw). 1600 steps
 are what ``real_bench.py --pattern lidar --budget 1500 --runs holdout-top`` reached for seed 0 on a 2-core machine;
-a step count (not a time) keeps the build reproducible."""
+a step count (not a time) keeps the build reproducible. Every training frame trains and the last weights ship
+(``select_frames = 0``, no moving average): with the hold-out, the weights that the photometric score of held-out
+frames chooses were no better by the gt than the last ones (``benchmarks/README.md``)."""
 
 MODELS: dict[str, tuple[str, str, str, str]] = {
     "synthetic": ("WEIGHTS", "CARD", "MODEL_CARD.md", "make pretrained"),
@@ -256,8 +260,9 @@ def _train_cpu_recipe(train_dir: Path, work: Path, steps: int, seed: int, overri
     the seconds of interrupted earlier attempts included (``work/train_seconds.txt``)."""
     from .train import Trainer, load_config
 
-    cfg = load_config(None, recipe="cpu", data=str(train_dir), out=str(work / "run"), steps=steps, pose="pnp",
-                      seed=seed, progress=progress, checkpoint_every=200, **overrides)
+    cfg = load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None], data=str(train_dir),
+                      out=str(work / "run"), steps=steps, pose="pnp", seed=seed, progress=progress,
+                      checkpoint_every=200, **overrides)
     t0 = time.perf_counter()
     trainer = Trainer(cfg, resume=(work / "run" / "checkpoint.pt").is_file())
     trainer.fit()

@@ -79,8 +79,8 @@ from .utils import progress_enabled
 
 __all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "CONFIG_VERSION", "check_config_version",
            "load_config", "DistEnv", "Trainer", "NonFiniteLossError", "CheckpointError", "TrainingAborted",
-           "EpochSampler", "train", "load_checkpoint", "previous_checkpoint_path", "build_model", "SPARSE_TERM_WARN",
-           "SparseTermWarning"]
+           "EpochSampler", "train", "load_checkpoint", "previous_checkpoint_path", "kept_weights", "build_model",
+           "SPARSE_TERM_WARN", "SparseTermWarning"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -207,6 +207,14 @@ def previous_checkpoint_path(path: str | Path) -> Path:
     """Where the checkpoint before ``path`` is kept: ``RUN/checkpoint.pt`` -> ``RUN/checkpoint.prev.pt``."""
     path = Path(path)
     return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+def kept_weights(run: str | Path) -> Path:
+    """The checkpoint a finished run predicts with: ``RUN/best.pt`` when it chose its weights (``select_frames``),
+    else ``RUN/checkpoint.pt`` (its last step; their moving average with ``ema_decay``)."""
+    run = Path(run)
+    best = run / "best.pt"
+    return best if best.is_file() else run / "checkpoint.pt"
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
@@ -750,23 +758,29 @@ class Trainer:
         return reason
 
     # ------------------------------------------------------------------ choosing the weights without gt
-    def _split_selection(self, pose: str) -> SequenceDataset:
-        """``select_frames``: the last frames of each training sequence leave training (and so does every training
-        sample with one of them as a source) and become the frames the weights are scored on; returns them as a
-        dataset without augmentation."""
+    def _split_selection(self, pose: str) -> SequenceDataset | None:
+        """``select_frames``: the last frames of each training sequence (at least ``max(offsets) + 1``, so that one
+        of them is a target with every source) leave training, and so does every training sample with one of them as
+        a source; they become the frames the weights are scored on. Returns them as a dataset without augmentation,
+        or None, with a notice, where the data is too small for that (no scoring sample, or fewer training samples
+        than a batch per process): then every frame trains and the last weights are what the run keeps."""
         cfg, ds = self.cfg, self.dataset
-        cut = [len(seq) - max(1, round(cfg.select_frames * len(seq))) for seq in ds.sequences]
+        reach = max(cfg.offsets)
+        cut = [len(seq) - max(reach + 1, round(cfg.select_frames * len(seq))) for seq in ds.sequences]
         sel = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                               pnp_method=cfg.pnp_method, augment=None, seed=cfg.seed, prior=cfg.prior,
                               prior_reach=cfg.prior_reach, cache_mb=0)
-        reach = max(cfg.offsets)
-        ds.items = [(k, t) for k, t in ds.items if t + reach < cut[k]]
+        train_items = [(k, t) for k, t in ds.items if t + reach < cut[k]]
         sel.items = [(k, t) for k, t in sel.items if t >= cut[k]]
-        if not sel.items or not ds.items:
-            frames = sum(len(seq) for seq in ds.sequences)
-            raise ValueError(f"select_frames: {cfg.select_frames} of the {frames} training frames leaves "
-                             f"{len(ds.items)} training and {len(sel.items)} scoring samples with all sources "
-                             f"{cfg.offsets}; both must be more than 0")
+        if not sel.items or len(train_items) < cfg.batch_size * self.world:
+            if self.rank == 0:
+                frames = sum(len(seq) for seq in ds.sequences)
+                print(f"select_frames: {cfg.select_frames} of the {frames} training frames would leave "
+                      f"{len(train_items)} training and {len(sel.items)} scoring samples with all sources "
+                      f"{cfg.offsets} (at least {cfg.batch_size * self.world} and 1 needed): every frame trains, "
+                      "no weights are chosen (no best.pt)", file=sys.stderr)
+            return None
+        ds.items = train_items
         return sel
 
     @torch.no_grad()

@@ -410,7 +410,7 @@ def test_a_frame_without_sparse_points_is_left_out_and_counted(data_copy, tmp_pa
     empty = data_copy / "seq_000" / "sparse" / "000002.png"
     io.write_depth_png(empty, np.zeros((48, 64), np.float32))  # a sensor drop-out
     cfg = load_config(None, recipe="cpu", data=str(data_copy), out=str(tmp_path / "run"), size=(48, 64), pose="gt",
-                      batch_size=2, steps=3, progress=False, log_every=1, device="cpu")
+                      batch_size=2, steps=3, progress=False, log_every=1, device="cpu", select_frames=0.0)
     assert cfg.prior == "linear"
     tr = Trainer(cfg)
     err = capsys.readouterr().err.strip()

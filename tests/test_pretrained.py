@@ -1,5 +1,6 @@
 """The shipped synthetic-rooms model: checksum, loading, and its recorded metrics reproduced."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -90,8 +91,10 @@ def test_real_weights_match_their_card_and_are_small():
     assert ckpt["dtype"] == "float16" and "optimizer" not in ckpt and ckpt["step"] == card["steps"]
     config = json.loads(ckpt["config"])
     assert config["recipe"] == "cpu" and card["steps"] == pretrained.REAL_RECIPE["steps"]
-    for key, value in pretrained.REAL_RECIPE["overrides"].items():  # trained with the recipe's overrides
-        assert config[key] == (list(value) if isinstance(value, tuple) else value), key
+    # trained with the recipe's overrides; a field the stored config lacks is newer than it and reads as its default
+    defaults = {f.name: f.default for f in dataclasses.fields(train.TrainConfig)}
+    for key, value in pretrained.REAL_RECIPE["overrides"].items():
+        assert config.get(key, defaults[key]) == (list(value) if isinstance(value, tuple) else value), key
     assert (pretrained.ROOT / "MODEL_CARD_real.md").read_text().count(card["sha256"]) == 1
 
 

@@ -42,6 +42,21 @@ def test_scoring_frames_never_train(synthetic_rooms, tmp_path):
     assert plain.select_dataset is None and len(plain.dataset.items) == 6
 
 
+def test_at_least_one_target_with_every_source_is_kept_out(synthetic_rooms, tmp_path):
+    """0.1 of 5 frames rounds to 0; the two frames that give frame 3 both its sources leave training instead."""
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 1, select_frames=0.1))
+    assert tr.select_dataset.items == [(0, 3), (1, 3)] and tr.dataset.items == [(0, 1), (1, 1)]
+
+
+def test_too_little_data_for_a_choice_trains_every_frame_and_says_so(synthetic_rooms, tmp_path, capsys):
+    tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 1, batch_size=3))
+    err = capsys.readouterr().err
+    assert "would leave 2 training and 2 scoring samples" in err and "at least 3 and 1 needed" in err
+    assert tr.select_dataset is None and tr.select is None and len(tr.dataset.items) == 6
+    tr.fit()
+    assert not tr.best_path.exists() and not (tmp_path / "run" / "select.csv").exists()
+
+
 def test_best_pt_holds_the_weights_of_the_best_scored_step(synthetic_rooms, tmp_path):
     tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 5))
     tr.fit()
@@ -95,8 +110,6 @@ def test_bad_selection_settings_are_refused(synthetic_rooms, tmp_path):
         make_cfg(synthetic_rooms, tmp_path / "r", 1, select_frames=0.5)
     with pytest.raises(ValueError, match="select_region"):
         make_cfg(synthetic_rooms, tmp_path / "r", 1, select_region="sky")
-    with pytest.raises(ValueError, match="leaves 4 training and 0 scoring samples"):
-        Trainer(make_cfg(synthetic_rooms, tmp_path / "r", 1, select_frames=0.2))
     tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "r2", 1, select_frames=0.0))
     with pytest.raises(RuntimeError, match="no selection frames"):
         tr.select_score()
