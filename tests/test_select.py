@@ -76,6 +76,27 @@ def test_best_pt_holds_the_weights_of_the_best_scored_step(synthetic_rooms, tmp_
     assert all(torch.equal(loaded[k], ckpt["model"][k]) for k in loaded)
 
 
+def test_the_cpu_recipe_chooses_its_weights_and_the_cli_names_them(synthetic_rooms, tmp_path, capsys):
+    from selfdeco_lite import cli
+    from selfdeco_lite.train import kept_weights
+
+    cfg = load_config(recipe="cpu", data=str(synthetic_rooms), out=str(tmp_path / "r"))
+    assert cfg.select_frames == 0.1 and cfg.ema_decay == 0.99
+    run = tmp_path / "cli"
+    assert cli.main(["train", str(synthetic_rooms), "--out", str(run), "--recipe", "cpu", "--pose", "gt",
+                     "--batch-size", "2", "--steps", "2", "--width", "0.125", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert f"predict with the chosen weights, {run / 'best.pt'}" in out
+    assert kept_weights(run) == run / "best.pt" and load_checkpoint(run / "best.pt")["step"] in (0, 2)
+    assert [int(r["step"]) for r in read_rows(run / "select.csv")] == [0, 2]
+    plain = tmp_path / "plain"
+    assert cli.main(["train", str(synthetic_rooms), "--out", str(plain), "--recipe", "cpu", "--pose", "gt",
+                     "--batch-size", "2", "--steps", "1", "--width", "0.125", "--quiet", "--select-frames", "0",
+                     "--ema-decay", "none"]) == 0
+    assert kept_weights(plain) == plain / "checkpoint.pt" and "chosen weights" not in capsys.readouterr().out
+    assert "ema" not in load_checkpoint(plain / "checkpoint.pt")
+
+
 def test_the_score_is_the_photometric_error_of_the_prediction(synthetic_rooms, tmp_path):
     """select_score = the mean over the scoring frames of metrics.photometric_regions of the network's depth."""
     tr = Trainer(make_cfg(synthetic_rooms, tmp_path / "run", 1))
