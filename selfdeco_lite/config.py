@@ -245,7 +245,8 @@ network is the fill, and training improves on it. It also chooses its weights wi
 sequence's frames stay out of training, a moving average of the weights (``ema_decay = 0.99``) is scored on them
 every 100 steps by the photometric error of their neighbours warped with its depth, and the best goes to
 ``RUN/best.pt`` (``select_frames``; on the real indoor video the last step's weights scatter from seed to seed,
-the chosen ones much less, and beat the fill). The paper's recipe (the :class:`TrainConfig` defaults) stays the one for GPUs."""
+the chosen ones much less, and beat the fill). The paper's recipe (the :class:`TrainConfig` defaults) stays the
+one for GPUs."""
 
 RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
 """Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""
