@@ -769,7 +769,7 @@ class Trainer:
         cut = [len(seq) - max(reach + 1, round(cfg.select_frames * len(seq))) for seq in ds.sequences]
         sel = SequenceDataset(cfg.data, offsets=cfg.offsets, size=cfg.size, crop=cfg.crop, pose=pose,
                               pnp_method=cfg.pnp_method, augment=None, seed=cfg.seed, prior=cfg.prior,
-                              prior_reach=cfg.prior_reach, cache_mb=0)
+                              prior_reach=cfg.prior_reach, cache_mb=cfg.cache_mb)  # exact: no augmentation
         train_items = [(k, t) for k, t in ds.items if t + reach < cut[k]]
         sel.items = [(k, t) for k, t in sel.items if t >= cut[k]]
         if not sel.items or len(train_items) < cfg.batch_size * self.world:
