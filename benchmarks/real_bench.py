@@ -70,6 +70,7 @@ RUNS: dict[str, dict] = {
     "holdout-top-1-scale-no-photo": {"holdout_top": (0.0, 0.6), "loss_scales": 1, "lambda_p": 0.0},
     "holdout-top-own-res": {"holdout_top": (0.0, 0.6), "photo_full_res": False},
     "holdout-top-offsets-1-3": {"holdout_top": (0.0, 0.6), "offsets": (-3, -1, 1, 3)},
+    "no-try-holdout-top": {"try_holdout_top": None},
     "last-weights": {"select_frames": 0.0, "ema_decay": None},
     "select": {"ema_decay": None},
     "ema": {"select_frames": 0.0},
@@ -130,15 +131,19 @@ def run_once(name: str, seed: int, train_dir: Path, val_dir: Path, args: argpars
         res = json.loads(done.read_text())
     else:
         overrides = {**RUNS[name], **extra}
+        if overrides.get("holdout_top") is not None:  # the run hides the top itself: no candidate to try
+            overrides.setdefault("try_holdout_top", None)
         cfg = train.load_config(None, recipe="cpu", clear=[k for k, v in overrides.items() if v is None],
                                 data=str(fit_dir), out=str(out), time_limit=args.budget, steps=10**9,
                                 checkpoint_every=10**9, progress=False, seed=seed, **overrides)
-        tr = train.Trainer(cfg)
         t0 = time.perf_counter()
-        tr.fit()
+        last = train.train(cfg)
         seconds = time.perf_counter() - t0
-        res = {"run": label, "seed": seed, "steps": tr.step, "images_per_s": tr.step * cfg.batch_size / seconds,
-               **({"best_step": tr.select["best_step"]} if tr.select is not None else {}),
+        steps = (last["step"] if last["candidate"] is None else  # every candidate's steps took the time
+                 sum(c["steps"] for c in json.loads((out / "choice.json").read_text())["candidates"].values()))
+        res = {"run": label, "seed": seed, "steps": last["step"], "images_per_s": steps * cfg.batch_size / seconds,
+               **({"best_step": last["best_step"]} if last["best_step"] is not None else {}),
+               **({"candidate": last["candidate"]} if last["candidate"] is not None else {}),
                **evaluate.evaluate_regions({"run": predictor(out)}, val_dir, args.far)["run"]}
     if "fit_rmse" not in res:
         fit = (res if fit_dir == val_dir else

@@ -363,7 +363,9 @@ def _run_train(args: argparse.Namespace) -> int:
     if last["interrupted"]:
         return EXIT_INTERRUPTED
     kept = kept_weights(cfg.out)
-    print(f"done: step {last.get('step', '?')}, checkpoint {Path(cfg.out) / 'checkpoint.pt'}"
+    print(f"done: step {last.get('step', '?')}"
+          + (f" of the candidate {last['candidate']}" if last.get("candidate") else "")
+          + f", checkpoint {Path(cfg.out) / 'checkpoint.pt'}"
           + (f"; predict with the chosen weights, {kept}" if kept.name == "best.pt" else ""))
     return EXIT_OK
 

@@ -127,6 +127,12 @@ class TrainConfig:
                                                  "bottom one; the depth loss still sees them (none: off)")
     holdout_top_p: float = _f(1.0, "beyond the paper: with --holdout-top, the probability that a training sample's "
                               "top is hidden (the others keep every point)")
+    try_holdout_top: tuple[float, float] | None = _f(None, "beyond the paper: with --select-frames (and no "
+                                                     "--holdout-top), train two candidates one after the other, "
+                                                     "without the hold-out and with --holdout-top LO HI, each for "
+                                                     "half of --time-limit (all the steps without one), and keep the "
+                                                     "one whose chosen weights score better on the selection frames "
+                                                     "(RUN/choice.json; RUN/candidates/ keeps both); none: one run")
     holdout_supervised: bool = _f(True, "beyond the paper: with --holdout / --holdout-top, the hidden points still "
                                   "count in the sparse-depth loss; --no-holdout-supervised: they leave the loss too, "
                                   "so only the images and the smoothness speak for the hidden region")
@@ -217,6 +223,8 @@ class TrainConfig:
             raise ValueError(f"select_region: expected all, far or beyond, got {self.select_region!r}")
         if self.loss_scales is not None and self.loss_scales < 1:
             raise ValueError(f"loss_scales: expected a number of scales >= 1 or None, got {self.loss_scales}")
+        if self.try_holdout_top is not None and not 0 <= self.try_holdout_top[0] <= self.try_holdout_top[1] < 1:
+            raise ValueError(f"try_holdout_top: expected fractions 0 <= LO <= HI < 1, got {self.try_holdout_top}")
         if not 0 <= self.holdout_top_p <= 1:
             raise ValueError(f"holdout_top_p: expected a probability in [0, 1], got {self.holdout_top_p}")
         if self.threads is not None and self.threads < 1:
@@ -232,7 +240,7 @@ class TrainConfig:
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
                         lr_halve_every=400, prior="linear", outside_bound=1.0, prior_reach=0.0, holdout=None,
                         holdout_top=None, lambda_d=1e-3, offsets=(-1, 1), log_every=10, imagenet_weights=None,
-                        select_frames=0.1, ema_decay=0.99)
+                        select_frames=0.1, ema_decay=0.99, try_holdout_top=(0.0, 0.6))
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
@@ -282,7 +290,7 @@ def resolve_recipe(recipe: str, device: str = "auto") -> str:
     return "paper" if cuda else "cpu"
 
 
-_TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout", "holdout_top")
+_TUPLE_KEYS = ("size", "crop", "offsets", "betas", "holdout", "holdout_top", "try_holdout_top")
 
 CONFIG_VERSION = 2
 """The conventions a stored config follows (sizes are (H, W)); a config of any other version is refused."""

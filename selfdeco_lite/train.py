@@ -79,8 +79,8 @@ from .utils import progress_enabled
 
 __all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "CONFIG_VERSION", "check_config_version",
            "load_config", "DistEnv", "Trainer", "NonFiniteLossError", "CheckpointError", "TrainingAborted",
-           "EpochSampler", "train", "load_checkpoint", "previous_checkpoint_path", "kept_weights", "build_model",
-           "SPARSE_TERM_WARN", "SparseTermWarning"]
+           "EpochSampler", "train", "CANDIDATES", "candidate_configs", "load_checkpoint", "previous_checkpoint_path",
+           "kept_weights", "build_model", "SPARSE_TERM_WARN", "SparseTermWarning"]
 
 
 class NonFiniteLossError(RuntimeError):
@@ -911,13 +911,117 @@ def _no_pose(seq: io.SequenceFolder, offsets) -> tuple[np.ndarray, np.ndarray]:
     return np.tile(np.eye(4), (n, len(offsets), 1, 1)), np.zeros((n, len(offsets)), dtype=bool)
 
 
+CANDIDATES = ("no-holdout-top", "holdout-top")
+"""The candidates of ``try_holdout_top``, in training order (``RUN/candidates/NAME``)."""
+_WINNER_FILES = ("checkpoint.pt", "best.pt", "log.csv", "select.csv", "val.csv", "curves.png")
+"""The files of the chosen candidate that :func:`train` copies into ``RUN``."""
+
+
+def candidate_configs(cfg: TrainConfig) -> list[tuple[str, TrainConfig]] | None:
+    """The runs :func:`train` makes of ``cfg``: None for one run in ``cfg.out``; with ``try_holdout_top`` (and
+    ``select_frames`` to choose by, and no ``holdout_top`` of its own) the :data:`CANDIDATES` as (name, config):
+    ``cfg`` without a hold-out and ``cfg`` with ``holdout_top = try_holdout_top``, each in ``RUN/candidates/NAME``
+    with half of ``time_limit``. A ``try_holdout_top`` that cannot apply is said in one line on stderr."""
+    if cfg.try_holdout_top is None:
+        return None
+    if cfg.holdout_top is not None or cfg.select_frames <= 0:
+        why = (f"the run hides the top already (holdout_top {cfg.holdout_top})" if cfg.holdout_top is not None else
+               "there are no selection frames to choose by (select_frames 0)")
+        if DistEnv.from_env().rank == 0:
+            print(f"try_holdout_top: {why}; one run", file=sys.stderr, flush=True)
+        return None
+    half = None if cfg.time_limit is None else cfg.time_limit / len(CANDIDATES)
+    base = dataclasses.replace(cfg, try_holdout_top=None, time_limit=half)
+    return [(name, dataclasses.replace(base, out=str(Path(cfg.out) / "candidates" / name), holdout_top=top))
+            for name, top in zip(CANDIDATES, (None, cfg.try_holdout_top))]
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    with io.atomic_write(dst) as tmp:
+        shutil.copyfile(src, tmp)
+
+
+def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]], resume: bool,
+                      resume_hint: str | None) -> dict:
+    """:func:`train` with candidates: each trained (or resumed) in turn, the one with the lowest best score kept.
+
+    ``RUN/choice.json`` records each finished candidate (its best score and step, steps, last logged values) and,
+    once all are, the chosen one, whose :data:`_WINNER_FILES` are then copied into ``RUN``. A candidate whose run
+    has no selection frames (too little data) ends the choice: it is the one kept. An interrupt returns at once;
+    ``resume`` continues the unfinished candidate and skips the finished ones, or, when the choice was made,
+    continues every candidate (more ``steps``, another ``time_limit``) and chooses again.
+    """
+    out = Path(cfg.out)
+    rank = DistEnv.from_env().rank
+    record_path = out / "choice.json"
+    record: dict = {"candidates": {}}
+    if resume:
+        if record_path.is_file():
+            record = json.loads(record_path.read_text())
+    elif rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        for name in (*_WINNER_FILES, "checkpoint.prev.pt", "choice.json"):  # a fresh run starts empty
+            (out / name).unlink(missing_ok=True)
+        with io.atomic_write(out / "config.json") as tmp:
+            tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    done = record["candidates"]
+    finished = record.pop("chosen", None) is not None  # resuming a finished choice continues every candidate
+    for k, (name, ccfg) in enumerate(candidates):
+        if name in done and not finished:
+            if done[name]["best_score"] is None:  # it had nothing to choose by: it is the one kept
+                break
+            continue
+        resumed = resume and (k == 0 or (Path(ccfg.out) / "checkpoint.pt").is_file())
+        trainer = Trainer(ccfg, resume=resumed)
+        trainer.resume_hint = "`train(cfg, resume=True)`" if resume_hint is None else resume_hint
+        last = trainer.fit()
+        if trainer.interrupted:
+            return {**last, "candidate": name}
+        sel = trainer.select
+        done[name] = {"best_score": None if sel is None else sel["best_score"],
+                      "best_step": None if sel is None else sel["best_step"], "steps": trainer.step,
+                      "last": {k2: v for k2, v in last.items() if isinstance(v, (int, float))}}
+        if rank == 0:
+            with io.atomic_write(record_path) as tmp:
+                tmp.write_text(json.dumps(record, indent=2))
+        if sel is None:
+            break
+    scored = {n: c for n, c in done.items() if c["best_score"] is not None}
+    chosen = min(scored, key=lambda n: scored[n]["best_score"]) if len(scored) == len(done) else list(done)[-1]
+    if rank == 0:
+        src = out / "candidates" / chosen
+        for name in _WINNER_FILES:
+            (out / name).unlink(missing_ok=True)
+            if (src / name).is_file():
+                _copy_atomic(src / name, out / name)
+        record["chosen"] = chosen
+        with io.atomic_write(record_path) as tmp:
+            tmp.write_text(json.dumps(record, indent=2))
+        scores = ", ".join(f"{n} {c['best_score']:.5f}" for n, c in scored.items())
+        print(f"kept the candidate {chosen}" + (f" (best scores on the selection frames: {scores})" if scores else "")
+              + f": its files are in {out}", file=sys.stderr, flush=True)
+    if dist.is_initialized():
+        dist.barrier()
+    c = done[chosen]
+    return {**c["last"], "step": c["steps"], "best_step": c["best_step"], "candidate": chosen, "interrupted": False}
+
+
 def train(cfg: TrainConfig, resume: bool = False, resume_hint: str | None = None) -> dict:
-    """Train (and clean up the process group under torchrun); ``resume_hint``: see :attr:`Trainer.resume_hint`."""
+    """Train ``cfg`` -- one run in ``cfg.out``, or with ``try_holdout_top`` its :func:`candidate_configs`, of which
+    the one that scores better on the selection frames is kept (its files copied into ``cfg.out``) -- and clean up
+    the process group under torchrun. Returns the kept run's last logged values with ``"step"``, ``"best_step"``
+    (the step of ``RUN/best.pt``, or None), ``"candidate"`` (its name, or None for one run) and ``"interrupted"``;
+    ``resume_hint``: see :attr:`Trainer.resume_hint`."""
     try:
+        candidates = candidate_configs(cfg)
+        if candidates is not None:
+            return _train_candidates(cfg, candidates, resume, resume_hint)
         trainer = Trainer(cfg, resume=resume)
         if resume_hint is not None:
             trainer.resume_hint = resume_hint
-        return trainer.fit()
+        last = trainer.fit()
+        best = trainer.select["best_step"] if trainer.select is not None else None
+        return {**last, "step": trainer.step, "best_step": best, "candidate": None}
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

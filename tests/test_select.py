@@ -8,13 +8,15 @@ trains (frame 2's +1 source is a scoring frame).
 from __future__ import annotations
 
 import csv
+import dataclasses
+import json
 import math
 
 import numpy as np
 import pytest
 import torch
 
-from selfdeco_lite import metrics
+from selfdeco_lite import metrics, train
 from selfdeco_lite.predict import ModelPredictor
 from selfdeco_lite.train import Trainer, load_checkpoint, load_config
 
@@ -185,3 +187,88 @@ def test_with_ema_the_average_is_scored_and_kept(synthetic_rooms, tmp_path):
 def test_ema_decay_out_of_range_is_refused(synthetic_rooms, tmp_path):
     with pytest.raises(ValueError, match="ema_decay"):
         make_cfg(synthetic_rooms, tmp_path / "r", 1, ema_decay=1.0)
+
+
+# ----------------------------------------------------------------------------- choosing whether to hide the top
+
+
+def test_try_holdout_top_makes_two_candidates_with_half_the_time_each(synthetic_rooms, tmp_path, capsys):
+    from selfdeco_lite.train import CANDIDATES, candidate_configs
+
+    cfg = make_cfg(synthetic_rooms, tmp_path / "run", 4, try_holdout_top=(0.0, 0.6), time_limit=100.0)
+    cands = candidate_configs(cfg)
+    assert [n for n, _ in cands] == list(CANDIDATES) == ["no-holdout-top", "holdout-top"]
+    (_, plain), (_, hidden) = cands
+    assert plain.holdout_top is None and hidden.holdout_top == (0.0, 0.6)
+    assert plain.time_limit == hidden.time_limit == 50.0 and plain.try_holdout_top is hidden.try_holdout_top is None
+    assert [c.out for _, c in cands] == [str(tmp_path / "run" / "candidates" / n) for n in CANDIDATES]
+    assert plain == dataclasses.replace(hidden, holdout_top=None, out=plain.out)  # nothing else differs
+    assert candidate_configs(dataclasses.replace(cfg, try_holdout_top=None)) is None
+    assert capsys.readouterr().err == ""
+    assert candidate_configs(dataclasses.replace(cfg, select_frames=0.0)) is None
+    assert "no selection frames to choose by (select_frames 0); one run" in capsys.readouterr().err
+    assert candidate_configs(dataclasses.replace(cfg, holdout_top=(0.1, 0.2))) is None
+    assert "the run hides the top already (holdout_top (0.1, 0.2)); one run" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="try_holdout_top"):
+        make_cfg(synthetic_rooms, tmp_path / "r", 1, try_holdout_top=(0.5, 0.2))
+
+
+def test_train_keeps_the_candidate_that_scores_better(synthetic_rooms, tmp_path):
+    run = tmp_path / "run"
+    last = train.train(make_cfg(synthetic_rooms, run, 3, try_holdout_top=(0.0, 0.9)))
+    record = json.loads((run / "choice.json").read_text())
+    scores = {n: c["best_score"] for n, c in record["candidates"].items()}
+    assert sorted(scores) == sorted(train.CANDIDATES) and scores["holdout-top"] != scores["no-holdout-top"]
+    chosen = min(scores, key=scores.get)
+    assert record["chosen"] == last["candidate"] == chosen
+    src = run / "candidates" / chosen
+    for name in ("best.pt", "checkpoint.pt", "select.csv", "log.csv"):
+        assert (run / name).read_bytes() == (src / name).read_bytes(), name
+    assert train.kept_weights(run) == run / "best.pt"
+    assert last["best_step"] == load_checkpoint(run / "best.pt")["step"] == record["candidates"][chosen]["best_step"]
+    assert last["step"] == 3 and not last["interrupted"]
+    # each candidate is its own run: the hidden top is in its config and nowhere else
+    tops = {n: json.loads((run / "candidates" / n / "config.json").read_text())["holdout_top"] for n in scores}
+    assert tops == {"no-holdout-top": None, "holdout-top": [0.0, 0.9]}
+    assert json.loads((run / "config.json").read_text())["try_holdout_top"] == [0.0, 0.9]
+
+
+def test_an_interrupted_choice_resumes_to_the_same_result(synthetic_rooms, tmp_path, monkeypatch, capsys):
+    import os
+    import signal
+
+    cfg = dict(try_holdout_top=(0.0, 0.9), checkpoint_every=1)
+    straight = train.train(make_cfg(synthetic_rooms, tmp_path / "A", 3, **cfg))
+    original = Trainer.train_step
+
+    def train_step(self, batch):  # SIGINT right after step 2 of the second candidate
+        parts = original(self, batch)
+        if self.step == 2 and self.out.name == "holdout-top":
+            os.kill(os.getpid(), signal.SIGINT)
+        return parts
+
+    monkeypatch.setattr(Trainer, "train_step", train_step)
+    run = tmp_path / "B"
+    paused = train.train(make_cfg(synthetic_rooms, run, 3, **cfg))
+    assert paused["interrupted"] and paused["candidate"] == "holdout-top" and not (run / "best.pt").exists()
+    assert "train(cfg, resume=True)` continues" in capsys.readouterr().err
+    assert list(json.loads((run / "choice.json").read_text())["candidates"]) == ["no-holdout-top"]
+    monkeypatch.setattr(Trainer, "train_step", original)
+    resumed = train.train(make_cfg(synthetic_rooms, run, 3, **cfg), resume=True)
+    assert {k: resumed[k] for k in ("candidate", "step", "best_step")} == \
+        {k: straight[k] for k in ("candidate", "step", "best_step")}
+    a, b = (json.loads((r / "choice.json").read_text()) for r in (tmp_path / "A", run))
+    for c in (*a["candidates"].values(), *b["candidates"].values()):
+        del c["last"]["images_per_s"]  # a measured speed
+    assert a == b
+    wa, wb = (load_checkpoint(r / "best.pt")["model"] for r in (tmp_path / "A", run))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_a_candidate_without_selection_frames_is_the_one_kept(synthetic_rooms, tmp_path, capsys):
+    run = tmp_path / "run"
+    last = train.train(make_cfg(synthetic_rooms, run, 1, batch_size=3, try_holdout_top=(0.0, 0.6)))
+    record = json.loads((run / "choice.json").read_text())
+    assert list(record["candidates"]) == ["no-holdout-top"] and record["chosen"] == "no-holdout-top"
+    assert last["best_step"] is None and not (run / "best.pt").exists() and (run / "checkpoint.pt").is_file()
+    assert not (run / "candidates" / "holdout-top").exists()
