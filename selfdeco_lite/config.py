@@ -240,7 +240,7 @@ class TrainConfig:
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
                         lr_halve_every=400, prior="linear", outside_bound=1.0, prior_reach=0.0, holdout=None,
                         holdout_top=None, lambda_d=1e-3, offsets=(-1, 1), log_every=10, imagenet_weights=None,
-                        select_frames=0.1, ema_decay=0.99, try_holdout_top=(0.0, 0.6))
+                        select_frames=0.1, ema_decay=0.99)
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
@@ -253,8 +253,11 @@ network is the fill, and training improves on it. It also chooses its weights wi
 sequence's frames stay out of training, a moving average of the weights (``ema_decay = 0.99``) is scored on them
 every 100 steps by the photometric error of their neighbours warped with its depth, and the best goes to
 ``RUN/best.pt`` (``select_frames``; on the real indoor video the last step's weights scatter from seed to seed,
-the chosen ones much less, and beat the fill). The paper's recipe (the :class:`TrainConfig` defaults) stays the
-one for GPUs."""
+the chosen ones much less, and beat the fill). With the same score ``try_holdout_top`` chooses whether to hide
+the top of the scan from the input; the recipe leaves it off (measured in ``benchmarks/README.md``: it helps the
+real video's LiDAR input, keeps the synthetic rooms as they are, and picks the hold-out on a score difference
+within the noise with 500 uniform points, where the gt says it hurts). The paper's recipe (the
+:class:`TrainConfig` defaults) stays the one for GPUs."""
 
 RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
 """Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""

@@ -7,7 +7,7 @@ trained model and the classical baselines on the held-out sequences -> figures. 
 
     OUT/data/{train,val}/seq_*/   sequence folders (+ the PnP pose cache)
     OUT/run/                      checkpoint.pt, best.pt (the weights it chose: evaluated), config.json, log.csv,
-                                  select.csv, curves.png; choice.json and candidates/ (``try_holdout_top``)
+                                  select.csv, curves.png
     OUT/figures/*.png             inputs, prediction vs baselines vs ground truth, their errors, training curves
     OUT/metrics.md                the metrics tables (also metrics.json)
 """
@@ -136,7 +136,7 @@ def _prediction_figures(val_dir: Path, predictors: dict, index: int = 4):
 def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int = DEMO_TRAIN_STEPS) -> dict:
     """Run every stage end to end; returns the metrics written to ``out/metrics.json``."""
     from .predict import ModelPredictor
-    from .train import kept_weights, load_config, train
+    from .train import Trainer, kept_weights, load_config
 
     out = Path(out)
     t_start = time.perf_counter()
@@ -172,9 +172,10 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     cfg = load_config(None, recipe="cpu", data=str(data / "train"), out=str(run), steps=train_steps, pose="pnp",
                       seed=seed, checkpoint_every=10**9, progress=progress)
     t0 = time.perf_counter()
-    trained = train(cfg)
-    if trained["interrupted"]:  # paused by Ctrl-C (called from Python): stop before evaluating a half-trained model
-        raise KeyboardInterrupt(f"demo training stopped at step {trained['step']} of {train_steps}")
+    trainer = Trainer(cfg)
+    trainer.fit()
+    if trainer.interrupted:  # paused by Ctrl-C (called from Python): stop before evaluating a half-trained model
+        raise KeyboardInterrupt(f"demo training stopped at step {trainer.step} of {train_steps}")
     train_s = time.perf_counter() - t0
 
     _log(progress, "[6/7] evaluation on the held-out sequences: the trained model and the classical baselines")
@@ -200,14 +201,10 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     figs.append(viz.save_figure(error_fig, out / "figures" / "prediction_errors.png"))
     figs.append(viz.save_figure(viz.training_curves(run / "log.csv"), out / "figures" / "training_curves.png"))
 
-    chosen, candidate = trained["best_step"], trained["candidate"]
+    chosen = trainer.select["best_step"] if trainer.select is not None else None
     weights = "the moving average of the weights" if cfg.ema_decay is not None else "the weights"
-    steps = ([trained["step"]] if candidate is None else  # every candidate's steps took the time
-             [c["steps"] for c in json.loads((run / "choice.json").read_text())["candidates"].values()])
-    runs = len(steps)
-    metrics = {"sequences": rows, "poses": poses, "training": {"steps": trained["step"], "runs": runs,
-               "seconds": train_s, "images_per_s": sum(steps) * cfg.batch_size / max(train_s, 1e-9),
-               "chosen_step": chosen, "chosen_candidate": candidate},
+    metrics = {"sequences": rows, "poses": poses, "training": {"steps": trainer.step, "seconds": train_s,
+               "images_per_s": trainer.step * cfg.batch_size / max(train_s, 1e-9), "chosen_step": chosen},
                "evaluation": evals,
                "synth_seconds": synth_s, "total_seconds": time.perf_counter() - t_start,
                "figures": [str(f.relative_to(out)) for f in figs]}
@@ -217,9 +214,7 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
           "`photo_*`: mean photometric error (0.85 SSIM + 0.15 L1) of frame t+1 warped into t with the",
           "ground-truth depth and pose, without warping, and with a constant 1 m depth.", "",
           "## Relative poses (XFeat + PnP-RANSAC, training sequences, against poses.txt)", "", _table([poses]), "",
-          f"## Training: {runs} x {trained['step']} steps in {train_s:.0f} s on the CPU", "",
-          *([f"Two candidates trained, without and with the top of the scan hidden from the input; kept: "
-             f"{candidate}, the one whose chosen weights score better.", ""] if runs > 1 else []),
+          f"## Training: {trainer.step} steps in {train_s:.0f} s on the CPU", "",
           *([f"Evaluated: {weights} at step {chosen}, chosen by the photometric error of the last frames of each",
              "training sequence, which training never read (no gt read either).", ""] if chosen is not None else []),
           "## Depth completion on the held-out sequences (metres, delta1 in %, mean over images)", "",

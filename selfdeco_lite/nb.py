@@ -111,14 +111,14 @@ def live_config(root: str | Path | None = None, name: str = "live", **overrides)
     poses, augmentation on, ``LIVE["steps"]`` steps, run folder ``root/runs/<name>``; ``overrides`` on top
     (e.g. ``lambda_p=0`` for the ablation without the photometric term; ``None`` clears a recipe value, e.g.
     ``outside_bound=None``, as ``--outside-bound none`` does on the command line). The recipe's choice of weights
-    is off (``select_frames=0``, ``ema_decay=None``, ``try_holdout_top=None``): on two 12-frame sequences and a few dozen steps every frame
+    is off (``select_frames=0``, ``ema_decay=None``): on two 12-frame sequences and a few dozen steps every frame
     trains and the course studies the last weights."""
     from .train import load_config
 
     root = Path(root) if root is not None else course_dir()
     values = {"size": None, "batch_size": 4, "pose": "pnp", "augment": True, "progress": False,
               "steps": LIVE["steps"], "checkpoint_every": 10**6, "select_frames": 0.0, "ema_decay": None,
-              "try_holdout_top": None, **overrides}
+              **overrides}
     return load_config(None, recipe="cpu", clear=[k for k, v in values.items() if v is None],
                        data=str(root / "train"), out=str(root / "runs" / name), **values)
 

@@ -54,7 +54,7 @@ RECIPE: dict = {
     "seed": 0,
     # on top of train.CPU_RECIPE: a slower learning-rate decay for a 3000-step run (400 suits 200-1500 steps);
     # every frame trains and the last weights ship (a fixed step count; the card records what they score)
-    "overrides": {"lr_halve_every": 1000, "select_frames": 0.0, "ema_decay": None, "try_holdout_top": None},
+    "overrides": {"lr_halve_every": 1000, "select_frames": 0.0, "ema_decay": None},
     "far_radius": 5.0,
 }
 """Everything that defines the shipped synthetic model: image size, data seeds, steps, overrides of the CPU recipe."""
@@ -68,8 +68,7 @@ REAL_RECIPE: dict = {
     "source": "hololens_train: frames 0-279 of DeepVideoMVS's HoloLens sequence 000 at 270x180 (MIT)",
     "train_frames": [0, 210], "val_frames": [210, 280],  # [start, stop) of the source's frames
     "lidar": {"beams": 16, "elevation": [-31.0, -1.0], "column_step": 2},  # sparsify --pattern lidar
-    "steps": 1600, "seed": 0, "overrides": {"holdout_top": (0.0, 0.6), "select_frames": 0.0, "ema_decay": None,
-                                     "try_holdout_top": None},
+    "steps": 1600, "seed": 0, "overrides": {"holdout_top": (0.0, 0.6), "select_frames": 0.0, "ema_decay": None},
     "far_radius": 5.0,
 }
 """Everything that defines the shipped real model: the split, the LiDAR pattern, steps, seed, CPU-recipe overrides.

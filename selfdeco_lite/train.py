@@ -784,10 +784,11 @@ class Trainer:
         return sel
 
     @torch.no_grad()
-    def select_score(self) -> float:
-        """The gt-free score of the current weights on the ``select_frames`` frames: the mean over them of
-        :func:`selfdeco_lite.metrics.photometric_regions` on ``select_region`` (the network in eval mode, as it
-        predicts; its moving average with ``ema_decay``). Lower is better."""
+    def select_scores(self) -> np.ndarray:
+        """``(N,)``: the gt-free score of the current weights on each of the N ``select_frames`` samples --
+        :func:`selfdeco_lite.metrics.photometric_regions` of the network's depth on ``select_region`` (in eval mode,
+        as it predicts; its moving average with ``ema_decay``), NaN for a sample without a pixel there that a source
+        sees. Lower is better."""
         from .metrics import photometric_regions
 
         if self.select_dataset is None:
@@ -796,13 +797,17 @@ class Trainer:
         for it, depth in self._predict(self.select_dataset):
             reg = photometric_regions(depth[0, 0].float().cpu(), it["rgb"], it["sources"], it["T_s_t"],
                                       it["pose_valid"], it["K"], it["sparse"][0].numpy())[self.cfg.select_region]
-            if reg is not None:
-                values.append(reg)
+            values.append(math.nan if reg is None else reg)
         self.net.train()
-        if not values:
+        values = np.asarray(values, dtype=np.float64)
+        if np.isnan(values).all():
             raise ValueError(f"select_region {self.cfg.select_region}: no scoring frame has a pixel there that a "
                              "source sees (for sparse input without a top scan line, use all)")
-        return float(np.mean(values))
+        return values
+
+    def select_score(self) -> float:
+        """The mean of :meth:`select_scores` over the samples that have one: the score :meth:`_select` compares."""
+        return float(np.nanmean(self.select_scores()))
 
     @property
     def best_path(self) -> Path:
@@ -962,6 +967,7 @@ def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]
         out.mkdir(parents=True, exist_ok=True)
         for name in (*_WINNER_FILES, "checkpoint.prev.pt", "choice.json"):  # a fresh run starts empty
             (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "candidates", ignore_errors=True)
         with io.atomic_write(out / "config.json") as tmp:
             tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     done = record["candidates"]
@@ -988,12 +994,17 @@ def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]
             break
     scored = {n: c for n, c in done.items() if c["best_score"] is not None}
     chosen = min(scored, key=lambda n: scored[n]["best_score"]) if len(scored) == len(done) else list(done)[-1]
+    if dist.is_initialized():  # the scores are rank 0's
+        box = [chosen]
+        dist.broadcast_object_list(box, src=0)
+        chosen = box[0]
     if rank == 0:
         src = out / "candidates" / chosen
         for name in _WINNER_FILES:
-            (out / name).unlink(missing_ok=True)
             if (src / name).is_file():
                 _copy_atomic(src / name, out / name)
+            else:
+                (out / name).unlink(missing_ok=True)
         record["chosen"] = chosen
         with io.atomic_write(record_path) as tmp:
             tmp.write_text(json.dumps(record, indent=2))

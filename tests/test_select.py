@@ -83,12 +83,19 @@ def test_the_cpu_recipe_chooses_its_weights_and_the_cli_names_them(synthetic_roo
     from selfdeco_lite.train import kept_weights
 
     cfg = load_config(recipe="cpu", data=str(synthetic_rooms), out=str(tmp_path / "r"))
-    assert cfg.select_frames == 0.1 and cfg.ema_decay == 0.99
+    assert cfg.select_frames == 0.1 and cfg.ema_decay == 0.99 and cfg.try_holdout_top is None
     run = tmp_path / "cli"
     assert cli.main(["train", str(synthetic_rooms), "--out", str(run), "--recipe", "cpu", "--pose", "gt",
                      "--batch-size", "2", "--steps", "2", "--width", "0.125", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert f"predict with the chosen weights, {run / 'best.pt'}" in out
+    assert "of the candidate" not in out and not (run / "choice.json").exists()
+    tried = tmp_path / "tried"
+    assert cli.main(["train", str(synthetic_rooms), "--out", str(tried), "--recipe", "cpu", "--pose", "gt",
+                     "--batch-size", "2", "--steps", "1", "--width", "0.125", "--quiet", "--try-holdout-top", "0",
+                     "0.6"]) == 0
+    chosen = json.loads((tried / "choice.json").read_text())["chosen"]
+    assert f"done: step 1 of the candidate {chosen}, checkpoint" in capsys.readouterr().out
     assert kept_weights(run) == run / "best.pt" and load_checkpoint(run / "best.pt")["step"] in (0, 2)
     assert [int(r["step"]) for r in read_rows(run / "select.csv")] == [0, 2]
     plain = tmp_path / "plain"
