@@ -118,6 +118,7 @@ def test_the_score_is_the_photometric_error_of_the_prediction(synthetic_rooms, t
         values.append(metrics.photometric_regions(depth, it["rgb"], it["sources"], it["T_s_t"], it["pose_valid"],
                                                    it["K"], it["sparse"][0].numpy())["all"])
     assert tr.select_score() == pytest.approx(float(np.mean(values)), rel=1e-6)
+    np.testing.assert_allclose(tr.select_scores(), values, rtol=1e-6)  # one per scoring sample, in order
 
 
 def test_resume_keeps_the_best_and_reaches_the_same_choice(synthetic_rooms, tmp_path):
