@@ -83,6 +83,10 @@ __all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "CONFIG_VER
            "kept_weights", "build_model", "SPARSE_TERM_WARN", "SparseTermWarning"]
 
 
+_RUN_OUTPUTS = ("log.csv", "val.csv", "select.csv", "curves.png", "best.pt")
+"""What a run writes into ``RUN`` besides its checkpoints and config: removed when a fresh run starts there."""
+
+
 class NonFiniteLossError(RuntimeError):
     """The loss became NaN or inf; the last good checkpoint is left as it was."""
 
@@ -406,7 +410,7 @@ class Trainer:
             self._resume()
         elif self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
-            for name in ("log.csv", "val.csv", "select.csv", "curves.png", "best.pt"):  # a fresh run starts empty
+            for name in _RUN_OUTPUTS:  # a fresh run starts empty
                 (self.out / name).unlink(missing_ok=True)
             with io.atomic_write(self.out / "config.json") as tmp:
                 tmp.write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
@@ -918,7 +922,7 @@ def _no_pose(seq: io.SequenceFolder, offsets) -> tuple[np.ndarray, np.ndarray]:
 
 CANDIDATES = ("no-holdout-top", "holdout-top")
 """The candidates of ``try_holdout_top``, in training order (``RUN/candidates/NAME``)."""
-_WINNER_FILES = ("checkpoint.pt", "best.pt", "log.csv", "select.csv", "val.csv", "curves.png")
+_WINNER_FILES = ("checkpoint.pt", *_RUN_OUTPUTS)
 """The files of the chosen candidate that :func:`train` copies into ``RUN``."""
 
 
