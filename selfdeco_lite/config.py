@@ -133,6 +133,10 @@ class TrainConfig:
                                                      "half of --time-limit (all the steps without one), and keep the "
                                                      "one whose chosen weights score better on the selection frames "
                                                      "(RUN/choice.json; RUN/candidates/ keeps both); none: one run")
+    try_min_blind_top: float = _f(0.1, "beyond the paper: --try-holdout-top tries only a sensor blind at the top: "
+                                  "in the median training frame at least this fraction of the image's rows lies "
+                                  "above the top sparse point (a 16-beam LiDAR below the optical axis: 0.49; 500 "
+                                  "uniform points: 0); 0: always try")
     holdout_supervised: bool = _f(True, "beyond the paper: with --holdout / --holdout-top, the hidden points still "
                                   "count in the sparse-depth loss; --no-holdout-supervised: they leave the loss too, "
                                   "so only the images and the smoothness speak for the hidden region")
@@ -225,6 +229,8 @@ class TrainConfig:
             raise ValueError(f"loss_scales: expected a number of scales >= 1 or None, got {self.loss_scales}")
         if self.try_holdout_top is not None and not 0 <= self.try_holdout_top[0] <= self.try_holdout_top[1] < 1:
             raise ValueError(f"try_holdout_top: expected fractions 0 <= LO <= HI < 1, got {self.try_holdout_top}")
+        if not 0 <= self.try_min_blind_top < 1:
+            raise ValueError(f"try_min_blind_top: expected a fraction of the rows in [0, 1), got {self.try_min_blind_top}")
         if not 0 <= self.holdout_top_p <= 1:
             raise ValueError(f"holdout_top_p: expected a probability in [0, 1], got {self.holdout_top_p}")
         if self.threads is not None and self.threads < 1:
@@ -240,7 +246,7 @@ class TrainConfig:
 CPU_RECIPE: dict = dict(encoder="resnet18", width=0.25, batch_size=4, lr=1e-3, lr_schedule_unit="step",
                         lr_halve_every=400, prior="linear", outside_bound=1.0, prior_reach=0.0, holdout=None,
                         holdout_top=None, lambda_d=1e-3, offsets=(-1, 1), log_every=10, imagenet_weights=None,
-                        select_frames=0.1, ema_decay=0.99)
+                        select_frames=0.1, ema_decay=0.99, try_holdout_top=(0.0, 0.6))
 """A short-run recipe for a laptop CPU (minutes, not days) -- beyond the paper, measured in
 ``benchmarks/real_bench.py`` and ``docs/paper_vs_implementation.md``: a quarter-width ResNet18 at the
 stored image size, a 10x larger learning rate halved every 400 steps, and a linear-fill prior that the
@@ -253,11 +259,13 @@ network is the fill, and training improves on it. It also chooses its weights wi
 sequence's frames stay out of training, a moving average of the weights (``ema_decay = 0.99``) is scored on them
 every 100 steps by the photometric error of their neighbours warped with its depth, and the best goes to
 ``RUN/best.pt`` (``select_frames``; on the real indoor video the last step's weights scatter from seed to seed,
-the chosen ones much less, and beat the fill). With the same score ``try_holdout_top`` chooses whether to hide
-the top of the scan from the input; the recipe leaves it off (measured in ``benchmarks/README.md``: it helps the
-real video's LiDAR input, keeps the synthetic rooms as they are, and picks the hold-out on a score difference
-within the noise with 500 uniform points, where the gt says it hurts). The paper's recipe (the
-:class:`TrainConfig` defaults) stays the one for GPUs."""
+the chosen ones much less, and beat the fill). With the same score :func:`selfdeco_lite.train.train` chooses
+whether to hide the top of the scan from the input (``try_holdout_top = (0, 0.6)``: two runs of half the time
+each) when the sensor is blind at the top (``try_min_blind_top``). Measured in ``benchmarks/README.md``: on the
+real video's 16-beam LiDAR input it keeps the hold-out, on the synthetic rooms the run without it. A pattern with
+points up to the top rows, such as 500 uniform points, trains one run: there the score cannot tell the two apart,
+and the gt says the hold-out hurts. The paper's recipe (the :class:`TrainConfig` defaults) stays the one for
+GPUs."""
 
 RECIPES: dict[str, dict] = {"paper": {}, "cpu": CPU_RECIPE}
 """Recipe name -> the :class:`TrainConfig` values it sets (``paper``: the dataclass defaults)."""

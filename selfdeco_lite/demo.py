@@ -136,7 +136,7 @@ def _prediction_figures(val_dir: Path, predictors: dict, index: int = 4):
 def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int = DEMO_TRAIN_STEPS) -> dict:
     """Run every stage end to end; returns the metrics written to ``out/metrics.json``."""
     from .predict import ModelPredictor
-    from .train import Trainer, kept_weights, load_config
+    from .train import kept_weights, load_config, train
 
     out = Path(out)
     t_start = time.perf_counter()
@@ -172,11 +172,12 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     cfg = load_config(None, recipe="cpu", data=str(data / "train"), out=str(run), steps=train_steps, pose="pnp",
                       seed=seed, checkpoint_every=10**9, progress=progress)
     t0 = time.perf_counter()
-    trainer = Trainer(cfg)
-    trainer.fit()
-    if trainer.interrupted:  # paused by Ctrl-C (called from Python): stop before evaluating a half-trained model
-        raise KeyboardInterrupt(f"demo training stopped at step {trainer.step} of {train_steps}")
+    last = train(cfg)
+    if last["interrupted"]:  # paused by Ctrl-C (called from Python): stop before evaluating a half-trained model
+        raise KeyboardInterrupt(f"demo training stopped at step {last['step']} of {train_steps}")
     train_s = time.perf_counter() - t0
+    choice = json.loads((run / "choice.json").read_text()) if last["candidate"] is not None else None
+    trained_steps = sum(c["steps"] for c in choice["candidates"].values()) if choice else last["step"]
 
     _log(progress, "[6/7] evaluation on the held-out sequences: the trained model and the classical baselines")
     predictors = {"SelfDeco (self-supervised)": ModelPredictor(kept_weights(run)),
@@ -201,10 +202,12 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     figs.append(viz.save_figure(error_fig, out / "figures" / "prediction_errors.png"))
     figs.append(viz.save_figure(viz.training_curves(run / "log.csv"), out / "figures" / "training_curves.png"))
 
-    chosen = trainer.select["best_step"] if trainer.select is not None else None
+    chosen = last["best_step"]
     weights = "the moving average of the weights" if cfg.ema_decay is not None else "the weights"
-    metrics = {"sequences": rows, "poses": poses, "training": {"steps": trainer.step, "seconds": train_s,
-               "images_per_s": trainer.step * cfg.batch_size / max(train_s, 1e-9), "chosen_step": chosen},
+    metrics = {"sequences": rows, "poses": poses, "training": {"steps": last["step"], "seconds": train_s,
+               "images_per_s": trained_steps * cfg.batch_size / max(train_s, 1e-9), "chosen_step": chosen,
+               "candidate": last["candidate"],
+               "candidate_scores": {n: c["best_score"] for n, c in choice["candidates"].items()} if choice else None},
                "evaluation": evals,
                "synth_seconds": synth_s, "total_seconds": time.perf_counter() - t_start,
                "figures": [str(f.relative_to(out)) for f in figs]}
@@ -214,7 +217,13 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
           "`photo_*`: mean photometric error (0.85 SSIM + 0.15 L1) of frame t+1 warped into t with the",
           "ground-truth depth and pose, without warping, and with a constant 1 m depth.", "",
           "## Relative poses (XFeat + PnP-RANSAC, training sequences, against poses.txt)", "", _table([poses]), "",
-          f"## Training: {trainer.step} steps in {train_s:.0f} s on the CPU", "",
+          f"## Training: {trained_steps} steps in {train_s:.0f} s on the CPU", "",
+          *(["The sensor is blind at the top, so the recipe trained two candidates of "
+             f"{last['step']} steps each, without and with the top of the scan hidden from the input "
+             f"(`try_holdout_top`), and kept `{last['candidate']}`, the one whose chosen weights score better on "
+             "the frames kept out of training: "
+             + ", ".join(f"{n} {c['best_score']:.5f}" for n, c in choice["candidates"].items()) + ".", ""]
+            if choice else []),
           *([f"Evaluated: {weights} at step {chosen}, chosen by the photometric error of the last frames of each",
              "training sequence, which training never read (no gt read either).", ""] if chosen is not None else []),
           "## Depth completion on the held-out sequences (metres, delta1 in %, mean over images)", "",

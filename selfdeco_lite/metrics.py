@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 __all__ = ["METRIC_KEYS", "REGIONS", "UNITS", "UNIT_ALIASES", "valid_mask", "far_from_points", "sensor_top",
-           "beyond_sensor", "region_masks", "depth_metrics", "region_metrics", "photometric_regions",
+           "beyond_sensor", "blind_top", "region_masks", "depth_metrics", "region_metrics", "photometric_regions",
            "aggregate_metrics", "aggregate_regions", "to_units", "unit_labels"]
 
 METRIC_KEYS = ("rmse", "mae", "irmse", "imae", "abs_rel", "delta1", "delta2", "delta3")
@@ -159,6 +159,23 @@ def beyond_sensor(sparse) -> np.ndarray:
     top = sensor_top(sparse)
     h = _as_numpy(sparse, "sparse").shape[0]
     return np.arange(h)[:, None] < top[None, :]
+
+
+def blind_top(sparse) -> float:
+    """The fraction of the image's rows above the top sparse point: ``min {v : sparse(v, u) > 0 for some u} / H``,
+    NaN without a point. A sensor whose beams all point below some elevation leaves the top rows blind (a
+    16-beam LiDAR 1-31 degrees below the optical axis: about half the rows); points drawn uniformly over the image
+    reach the top row (500 points in 180 rows: 0 in most frames).
+
+    >>> s = np.zeros((4, 3), np.float32); s[2, 0] = s[3, 2] = 1.0
+    >>> blind_top(s)
+    0.5
+    """
+    s = _as_numpy(sparse, "sparse")
+    if s.ndim != 2:
+        raise ValueError(f"sparse: expected (H, W), got {s.shape}")
+    rows = np.flatnonzero((s > 0).any(1))
+    return float(rows[0]) / s.shape[0] if rows.size else float("nan")
 
 
 def region_masks(sparse, far_radius: float = 5.0) -> dict[str, np.ndarray]:

@@ -79,8 +79,8 @@ from .utils import progress_enabled
 
 __all__ = ["CPU_RECIPE", "RECIPES", "resolve_recipe", "TrainConfig", "CONFIG_VERSION", "check_config_version",
            "load_config", "DistEnv", "Trainer", "NonFiniteLossError", "CheckpointError", "TrainingAborted",
-           "EpochSampler", "train", "CANDIDATES", "candidate_configs", "load_checkpoint", "previous_checkpoint_path",
-           "kept_weights", "build_model", "SPARSE_TERM_WARN", "SparseTermWarning"]
+           "EpochSampler", "train", "CANDIDATES", "candidate_configs", "input_blind_top", "load_checkpoint",
+           "previous_checkpoint_path", "kept_weights", "build_model", "SPARSE_TERM_WARN", "SparseTermWarning"]
 
 
 _RUN_OUTPUTS = ("log.csv", "val.csv", "select.csv", "curves.png", "best.pt")
@@ -926,16 +926,42 @@ _WINNER_FILES = ("checkpoint.pt", *_RUN_OUTPUTS)
 """The files of the chosen candidate that :func:`train` copies into ``RUN``."""
 
 
+def input_blind_top(data: str | Path, max_frames: int = 256) -> float:
+    """The median over the training frames of :func:`selfdeco_lite.metrics.blind_top`: the fraction of the rows
+    that lie above the top sparse point. At most ``max_frames`` frames, evenly spaced over every sequence folder
+    under ``data``, are read; frames without a point are skipped (NaN when no frame has one)."""
+    from .metrics import blind_top
+
+    paths = [p for seq in io.find_sequences(data) for p in sorted((seq / "sparse").glob("*.png"))]
+    if len(paths) > max_frames:
+        paths = [paths[i] for i in np.linspace(0, len(paths) - 1, max_frames).round().astype(int)]
+    fractions = np.array([blind_top(io.read_depth_png(p)) for p in paths])
+    return float(np.nanmedian(fractions)) if np.isfinite(fractions).any() else float("nan")
+
+
 def candidate_configs(cfg: TrainConfig) -> list[tuple[str, TrainConfig]] | None:
     """The runs :func:`train` makes of ``cfg``: None for one run in ``cfg.out``; with ``try_holdout_top`` (and
-    ``select_frames`` to choose by, and no ``holdout_top`` of its own) the :data:`CANDIDATES` as (name, config):
-    ``cfg`` without a hold-out and ``cfg`` with ``holdout_top = try_holdout_top``, each in ``RUN/candidates/NAME``
-    with half of ``time_limit``. A ``try_holdout_top`` that cannot apply is said in one line on stderr."""
+    ``select_frames`` to choose by, no ``holdout_top`` of its own, and a sparse input blind at the top: an
+    :func:`input_blind_top` of at least ``try_min_blind_top``) the :data:`CANDIDATES` as (name, config): ``cfg``
+    without a hold-out and ``cfg`` with ``holdout_top = try_holdout_top``, each in ``RUN/candidates/NAME`` with
+    half of ``time_limit``. A ``try_holdout_top`` that does not apply is said in one line on stderr.
+
+    Hiding the top of the scan teaches the network to extrapolate above the top points, which a sensor blind at
+    the top needs beyond its top beam; points that reach the top rows leave nothing above them to extrapolate to,
+    and there the score cannot tell the two runs apart (``benchmarks/README.md``)."""
     if cfg.try_holdout_top is None:
         return None
-    if cfg.holdout_top is not None or cfg.select_frames <= 0:
-        why = (f"the run hides the top already (holdout_top {cfg.holdout_top})" if cfg.holdout_top is not None else
-               "there are no selection frames to choose by (select_frames 0)")
+    why = None
+    if cfg.holdout_top is not None:
+        why = f"the run hides the top already (holdout_top {cfg.holdout_top})"
+    elif cfg.select_frames <= 0:
+        why = "there are no selection frames to choose by (select_frames 0)"
+    elif cfg.try_min_blind_top > 0:
+        blind = input_blind_top(cfg.data)
+        if not blind >= cfg.try_min_blind_top:
+            why = (f"the sparse input reaches the top of the image (in the median frame {blind:.3f} of the rows lie "
+                   f"above the top point, under try_min_blind_top {cfg.try_min_blind_top})")
+    if why is not None:
         if DistEnv.from_env().rank == 0:
             print(f"try_holdout_top: {why}; one run", file=sys.stderr, flush=True)
         return None

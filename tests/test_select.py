@@ -79,21 +79,27 @@ def test_best_pt_holds_the_weights_of_the_best_scored_step(synthetic_rooms, tmp_
 
 
 def test_the_cpu_recipe_chooses_its_weights_and_the_cli_names_them(synthetic_rooms, tmp_path, capsys):
-    from selfdeco_lite import cli
+    from selfdeco_lite import cli, sparsify
     from selfdeco_lite.train import kept_weights
 
     cfg = load_config(recipe="cpu", data=str(synthetic_rooms), out=str(tmp_path / "r"))
-    assert cfg.select_frames == 0.1 and cfg.ema_decay == 0.99 and cfg.try_holdout_top is None
+    assert cfg.select_frames == 0.1 and cfg.ema_decay == 0.99
+    assert cfg.try_holdout_top == (0.0, 0.6) and cfg.try_min_blind_top == 0.1
+    # 100 uniform points per frame reach the top rows: one run, said in one line
+    uniform = tmp_path / "uniform"
+    sparsify.sparsify_dataset(synthetic_rooms, uniform, pattern="uniform", points=100, progress=False)
     run = tmp_path / "cli"
-    assert cli.main(["train", str(synthetic_rooms), "--out", str(run), "--recipe", "cpu", "--pose", "gt",
+    assert cli.main(["train", str(uniform), "--out", str(run), "--recipe", "cpu", "--pose", "gt",
                      "--batch-size", "2", "--steps", "2", "--width", "0.125", "--quiet"]) == 0
-    out = capsys.readouterr().out
-    assert f"predict with the chosen weights, {run / 'best.pt'}" in out
-    assert "of the candidate" not in out and not (run / "choice.json").exists()
+    captured = capsys.readouterr()
+    assert "try_holdout_top: the sparse input reaches the top of the image (in the median frame 0.000 of the rows " \
+           "lie above the top point, under try_min_blind_top 0.1); one run" in captured.err
+    assert f"predict with the chosen weights, {run / 'best.pt'}" in captured.out
+    assert "of the candidate" not in captured.out and not (run / "choice.json").exists()
+    # the synthetic rooms' scan lines leave the top 0.156 of the rows blind: two candidates
     tried = tmp_path / "tried"
     assert cli.main(["train", str(synthetic_rooms), "--out", str(tried), "--recipe", "cpu", "--pose", "gt",
-                     "--batch-size", "2", "--steps", "1", "--width", "0.125", "--quiet", "--try-holdout-top", "0",
-                     "0.6"]) == 0
+                     "--batch-size", "2", "--steps", "1", "--width", "0.125", "--quiet"]) == 0
     chosen = json.loads((tried / "choice.json").read_text())["chosen"]
     assert f"done: step 1 of the candidate {chosen}, checkpoint" in capsys.readouterr().out
     assert kept_weights(run) == run / "best.pt" and load_checkpoint(run / "best.pt")["step"] in (0, 2)
@@ -219,6 +225,39 @@ def test_try_holdout_top_makes_two_candidates_with_half_the_time_each(synthetic_
     assert "the run hides the top already (holdout_top (0.1, 0.2)); one run" in capsys.readouterr().err
     with pytest.raises(ValueError, match="try_holdout_top"):
         make_cfg(synthetic_rooms, tmp_path / "r", 1, try_holdout_top=(0.5, 0.2))
+
+
+def test_the_try_needs_a_sensor_blind_at_the_top(synthetic_rooms, tmp_path, capsys):
+    from selfdeco_lite import io, sparsify
+    from selfdeco_lite.train import candidate_configs, input_blind_top
+
+    frames = [io.read_depth_png(p) for p in sorted(synthetic_rooms.glob("*/sparse/*.png"))]
+    tops = [int(np.flatnonzero((f > 0).any(1))[0]) / f.shape[0] for f in frames]
+    assert input_blind_top(synthetic_rooms) == pytest.approx(np.median(tops)) and np.median(tops) > 0.1
+    assert input_blind_top(synthetic_rooms, max_frames=2) == pytest.approx(np.median([tops[0], tops[-1]]))
+    uniform = tmp_path / "uniform"
+    sparsify.sparsify_dataset(synthetic_rooms, uniform, pattern="uniform", points=100, progress=False)
+    assert input_blind_top(uniform) < 0.1
+    cfg = make_cfg(uniform, tmp_path / "run", 4, try_holdout_top=(0.0, 0.6))
+    assert candidate_configs(cfg) is None
+    assert "the sparse input reaches the top of the image" in capsys.readouterr().err
+    assert len(candidate_configs(dataclasses.replace(cfg, try_min_blind_top=0.0))) == 2  # 0: always try
+    assert capsys.readouterr().err == ""
+    blind = make_cfg(synthetic_rooms, tmp_path / "run", 4, try_holdout_top=(0.0, 0.6), try_min_blind_top=0.5)
+    assert candidate_configs(blind) is None  # the rooms' 0.16 is under 0.5
+    with pytest.raises(ValueError, match="try_min_blind_top"):
+        make_cfg(synthetic_rooms, tmp_path / "r", 1, try_min_blind_top=1.0)
+
+
+def test_blind_top_is_the_rows_above_the_top_point():
+    s = np.zeros((10, 4), np.float32)
+    assert math.isnan(metrics.blind_top(s))
+    s[7, 0] = 2.0
+    assert metrics.blind_top(s) == 0.7
+    s[3, 3] = 1.0
+    assert metrics.blind_top(torch.from_numpy(s)) == 0.3
+    with pytest.raises(ValueError, match=r"expected \(H, W\)"):
+        metrics.blind_top(s[None])
 
 
 def test_train_keeps_the_candidate_that_scores_better(synthetic_rooms, tmp_path):
