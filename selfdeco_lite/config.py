@@ -127,12 +127,14 @@ class TrainConfig:
                                                  "bottom one; the depth loss still sees them (none: off)")
     holdout_top_p: float = _f(1.0, "beyond the paper: with --holdout-top, the probability that a training sample's "
                               "top is hidden (the others keep every point)")
-    try_holdout_top: tuple[float, float] | None = _f(None, "beyond the paper: with --select-frames (and no "
-                                                     "--holdout-top), train two candidates one after the other, "
-                                                     "without the hold-out and with --holdout-top LO HI, each for "
-                                                     "half of --time-limit (all the steps without one), and keep the "
-                                                     "one whose chosen weights score better on the selection frames "
-                                                     "(RUN/choice.json; RUN/candidates/ keeps both); none: one run")
+    try_holdout_top: tuple[float, float] | None = _f(None, "beyond the paper (the CPU recipe: 0 0.6): with "
+                                                     "--select-frames, no --holdout-top and a sensor blind at the "
+                                                     "top (--try-min-blind-top), train two candidates one after "
+                                                     "the other, without the hold-out and with --holdout-top LO HI, "
+                                                     "each for half of --time-limit (all the steps without one), and "
+                                                     "keep the one whose chosen weights score better on the "
+                                                     "selection frames (RUN/choice.json; RUN/candidates/ keeps "
+                                                     "both); none: one run")
     try_min_blind_top: float = _f(0.1, "beyond the paper: --try-holdout-top tries only a sensor blind at the top: "
                                   "in the median training frame at least this fraction of the image's rows lies "
                                   "above the top sparse point (a 16-beam LiDAR below the optical axis: 0.49; 500 "
@@ -230,7 +232,8 @@ class TrainConfig:
         if self.try_holdout_top is not None and not 0 <= self.try_holdout_top[0] <= self.try_holdout_top[1] < 1:
             raise ValueError(f"try_holdout_top: expected fractions 0 <= LO <= HI < 1, got {self.try_holdout_top}")
         if not 0 <= self.try_min_blind_top < 1:
-            raise ValueError(f"try_min_blind_top: expected a fraction of the rows in [0, 1), got {self.try_min_blind_top}")
+            raise ValueError(f"try_min_blind_top: expected a fraction of the rows in [0, 1), got "
+                             f"{self.try_min_blind_top}")
         if not 0 <= self.holdout_top_p <= 1:
             raise ValueError(f"holdout_top_p: expected a probability in [0, 1], got {self.holdout_top_p}")
         if self.threads is not None and self.threads < 1:
