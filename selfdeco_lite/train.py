@@ -403,8 +403,10 @@ class Trainer:
         self.interrupted: str | None = None  # the signal that stopped the last fit(), if one did
         self._last_good: tuple[Path, int] | None = None  # (file, step) of this run's newest complete checkpoint
         self._at_path: tuple[int, int, int] | None = None  # (step, epoch, batch) of this run's checkpoint.pt
-        # --select-frames: the best score so far, the step of its weights (RUN/best.pt), the last step scored
-        self.select: dict | None = ({"best_score": math.inf, "best_step": None, "scored_step": None}
+        # --select-frames: the score and step of the kept weights (RUN/best.pt), the lowest score so far (its step
+        # and per-sample scores, for select_tolerance), the last step scored
+        self.select: dict | None = ({"best_score": math.inf, "best_step": None, "lowest_score": math.inf,
+                                     "lowest_step": None, "lowest_scores": None, "scored_step": None}
                                     if self.select_dataset is not None else None)
         if resume:
             self._resume()
@@ -688,8 +690,13 @@ class Trainer:
         elif self.rank == 0:
             self._plot()
         if self.select is not None and self.select["best_step"] is not None:
+            sel = self.select
+            lowest = sel.get("lowest_step", sel["best_step"])
+            within = ("" if lowest == sel["best_step"] else
+                      f"; within {self.cfg.select_tolerance:g} standard errors of the lowest, "
+                      f"{sel['lowest_score']:.5f} at step {lowest}")
             self._notice(f"best weights by the photometric error on the selection frames: step "
-                         f"{self.select['best_step']} of {self.step} (score {self.select['best_score']:.5f}), "
+                         f"{sel['best_step']} of {self.step} (score {sel['best_score']:.5f}{within}), "
                          f"{self.best_path}")
         return {**last, "interrupted": self.interrupted is not None}
 
@@ -818,13 +825,23 @@ class Trainer:
         return self.out / "best.pt"
 
     def _select(self) -> None:
-        """Score the current weights once per step; when they beat the best so far, write them to ``best.pt``
-        (atomically, in the format of ``checkpoint.pt``)."""
+        """Score the current weights once per step and keep them in ``best.pt`` (atomically, in the format of
+        ``checkpoint.pt``) when they score lower than every earlier step, or, with ``select_tolerance`` k > 0, when
+        their score is within k standard errors of the lowest so far: the mean of the per-sample differences
+        ``d_i = s_i - s_i^lowest`` is at most ``k std(d) / sqrt(n)`` (n samples scored by both). The latest such
+        weights are kept: where the score cannot tell snapshots apart, the later one has trained longer."""
         if self.select is None or self.select["scored_step"] == self.step:
             return
-        score = self.select_score() if self.rank == 0 else math.nan
-        if score < self.select["best_score"]:
-            self.select.update(best_score=score, best_step=self.step, scored_step=self.step)
+        scores = self.select_scores() if self.rank == 0 else None
+        score = float(np.nanmean(scores)) if scores is not None else math.nan
+        sel = self.select
+        keep = score < sel.get("lowest_score", sel["best_score"])
+        if keep:
+            sel.update(lowest_score=score, lowest_step=self.step, lowest_scores=scores.tolist())
+        elif scores is not None and self.cfg.select_tolerance > 0 and sel.get("lowest_scores") is not None:
+            keep = _within_tolerance(scores, np.asarray(sel["lowest_scores"]), self.cfg.select_tolerance)
+        if keep:
+            sel.update(best_score=score, best_step=self.step, scored_step=self.step)
             data = _serialise(self.state())  # with ema_decay, load_model predicts with its "ema" entry
             try:
                 with io.atomic_write(self.best_path) as tmp:
@@ -833,7 +850,8 @@ class Trainer:
                 raise CheckpointError(_write_failure(self.best_path, len(data), e, self._last_good_text())) from None
         self.select["scored_step"] = self.step
         self._log("select.csv", {"step": self.step, "score": score, "best_step": self.select["best_step"],
-                                 "best_score": self.select["best_score"]})
+                                 "best_score": self.select["best_score"],
+                                 "lowest_step": self.select.get("lowest_step", self.select["best_step"])})
         if self.world > 1:
             dist.barrier()
 
@@ -912,6 +930,16 @@ def _workers_ignore_interrupts(worker_id: int) -> None:
     them (a terminal's Ctrl-C reaches every process of its group)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _within_tolerance(scores: np.ndarray, lowest: np.ndarray, k: float) -> bool:
+    """Whether ``scores`` (N,) is within ``k`` paired standard errors of ``lowest`` (N,): with ``d`` the
+    differences over the samples both score (at least two), ``mean(d) <= k std(d, ddof=1) / sqrt(len(d))``."""
+    d = scores - lowest
+    d = d[np.isfinite(d)]
+    if d.size < 2:
+        return False
+    return bool(d.mean() <= k * d.std(ddof=1) / math.sqrt(d.size))
 
 
 def _no_pose(seq: io.SequenceFolder, offsets) -> tuple[np.ndarray, np.ndarray]:

@@ -127,22 +127,59 @@ def test_the_score_is_the_photometric_error_of_the_prediction(synthetic_rooms, t
     np.testing.assert_allclose(tr.select_scores(), values, rtol=1e-6)  # one per scoring sample, in order
 
 
-def test_resume_keeps_the_best_and_reaches_the_same_choice(synthetic_rooms, tmp_path):
-    a = Trainer(make_cfg(synthetic_rooms, tmp_path / "A", 3))
+@pytest.mark.parametrize("tolerance", [0.0, 1e9])
+def test_resume_keeps_the_best_and_reaches_the_same_choice(synthetic_rooms, tmp_path, tolerance):
+    kw = dict(select_tolerance=tolerance, lr=0.1)  # a score that rises again after step 1
+    a = Trainer(make_cfg(synthetic_rooms, tmp_path / "A", 3, **kw))
     a.fit()
-    a = Trainer(make_cfg(synthetic_rooms, tmp_path / "A", 6), resume=True)
+    a = Trainer(make_cfg(synthetic_rooms, tmp_path / "A", 6, **kw), resume=True)
     assert a.select["scored_step"] == 3 and a.select["best_score"] < math.inf
     a.fit()
-    b = Trainer(make_cfg(synthetic_rooms, tmp_path / "B", 6))
+    b = Trainer(make_cfg(synthetic_rooms, tmp_path / "B", 6, **kw))
     b.fit()
     assert a.select == b.select
+    assert (a.select["best_step"] == a.select["lowest_step"]) == (tolerance == 0)  # the tolerance chose
     ra, rb = read_rows(tmp_path / "A" / "select.csv"), read_rows(tmp_path / "B" / "select.csv")
     assert ra == rb and len(ra) == 7
     wa, wb = load_checkpoint(tmp_path / "A" / "best.pt")["model"], load_checkpoint(tmp_path / "B" / "best.pt")["model"]
     assert all(torch.equal(wa[k], wb[k]) for k in wb)
 
 
+def test_within_tolerance_is_the_paired_standard_error_of_the_differences():
+    lowest = np.array([1.0, 2.0, 3.0, np.nan])
+    # differences 0.1, 0.3, 0.2 (the NaN sample drops out): mean 0.2, std 0.1, standard error 0.1 / sqrt(3)
+    scores = lowest + np.array([0.1, 0.3, 0.2, 0.0])
+    se = 0.1 / math.sqrt(3)
+    assert train._within_tolerance(scores, lowest, 0.2 / se + 1e-6)
+    assert not train._within_tolerance(scores, lowest, 0.2 / se - 1e-6)
+    assert train._within_tolerance(lowest - 0.5, lowest, 0.0)  # lower on every sample: within any tolerance
+    assert not train._within_tolerance(scores[:1], lowest[:1], 1e9)  # one sample has no standard error
+
+
+def test_a_tolerance_keeps_the_latest_weights_within_it(synthetic_rooms, tmp_path):
+    """select_tolerance 0 keeps the lowest score; a tolerance that every step meets keeps the last step, while
+    select.csv still names the lowest."""
+    strict = Trainer(make_cfg(synthetic_rooms, tmp_path / "strict", 5, lr=0.1))  # a score that rises again
+    strict.fit()
+    rows = read_rows(tmp_path / "strict" / "select.csv")
+    scores = [float(r["score"]) for r in rows]
+    running = [int(np.argmin(scores[:i + 1])) for i in range(len(scores))]
+    assert [int(r["lowest_step"]) for r in rows] == running == [int(r["best_step"]) for r in rows]
+    assert running[-1] != 5  # the last step is not the lowest, so the tolerance below changes the choice
+    loose = Trainer(make_cfg(synthetic_rooms, tmp_path / "loose", 5, lr=0.1, select_tolerance=1e9))
+    loose.fit()
+    rows = read_rows(tmp_path / "loose" / "select.csv")
+    assert [float(r["score"]) for r in rows] == pytest.approx(scores, rel=1e-6)  # the same run, scored the same
+    assert [int(r["lowest_step"]) for r in rows] == running
+    assert [int(r["best_step"]) for r in rows] == list(range(6))
+    assert loose.select["best_step"] == 5 and loose.select["lowest_step"] == running[-1]
+    assert loose.select["best_score"] == pytest.approx(scores[5], rel=1e-6)
+    assert load_checkpoint(tmp_path / "loose" / "best.pt")["step"] == 5
+
+
 def test_bad_selection_settings_are_refused(synthetic_rooms, tmp_path):
+    with pytest.raises(ValueError, match="select_tolerance"):
+        make_cfg(synthetic_rooms, tmp_path / "r", 1, select_tolerance=-1.0)
     with pytest.raises(ValueError, match="select_frames"):
         make_cfg(synthetic_rooms, tmp_path / "r", 1, select_frames=0.5)
     with pytest.raises(ValueError, match="select_region"):
