@@ -135,6 +135,9 @@ class TrainConfig:
                                                      "keep the one whose chosen weights score better on the "
                                                      "selection frames (RUN/choice.json; RUN/candidates/ keeps "
                                                      "both); none: one run")
+    try_select_tolerance: float = _f(1.0, "beyond the paper: with --try-holdout-top, the --select-tolerance of the "
+                                     "candidate that hides the top (in a hold-out run the score flattens while the "
+                                     "gt error keeps falling); the other candidate keeps the run's own")
     try_min_blind_top: float = _f(0.1, "beyond the paper: --try-holdout-top tries only a sensor blind at the top: "
                                   "in the median training frame at least this fraction of the image's rows lies "
                                   "above the top sparse point (a 16-beam LiDAR below the optical axis: 0.49; 500 "
@@ -182,7 +185,8 @@ class TrainConfig:
     select_every: int = _f(100, "with --select-frames: steps between scores")
     select_tolerance: float = _f(0.0, "beyond the paper: with --select-frames, keep the latest weights whose score is "
                                  "within this many standard errors of the lowest so far (paired over the selection "
-                                 "frames; 1: the one-standard-error rule); 0: the lowest")
+                                 "frames, their effective number for correlated neighbouring frames; 1: the "
+                                 "one-standard-error rule); 0: the lowest")
     ema_decay: float | None = _f(None, "beyond the paper: also keep an exponential moving average of the weights and "
                                  "BatchNorm statistics, a <- d a + (1 - d) w after every step from the first one on "
                                  "(0.99: about the last 100 steps); it is what predicts from the checkpoint and what "
@@ -226,8 +230,9 @@ class TrainConfig:
         if not 0 <= self.select_frames < 0.5 or self.select_every < 1:
             raise ValueError(f"select_frames, select_every: expected a fraction in [0, 0.5) and a positive number of "
                              f"steps, got {self.select_frames}, {self.select_every}")
-        if not self.select_tolerance >= 0:
-            raise ValueError(f"select_tolerance: expected standard errors >= 0, got {self.select_tolerance}")
+        if not (self.select_tolerance >= 0 and self.try_select_tolerance >= 0):
+            raise ValueError(f"select_tolerance, try_select_tolerance: expected standard errors >= 0, got "
+                             f"{self.select_tolerance}, {self.try_select_tolerance}")
         if self.ema_decay is not None and not 0 < self.ema_decay < 1:
             raise ValueError(f"ema_decay: expected a decay in (0, 1) or none, got {self.ema_decay}")
         if self.select_region not in ("all", "far", "beyond"):

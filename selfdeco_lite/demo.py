@@ -207,7 +207,7 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
     metrics = {"sequences": rows, "poses": poses, "training": {"steps": last["step"], "seconds": train_s,
                "images_per_s": trained_steps * cfg.batch_size / max(train_s, 1e-9), "chosen_step": chosen,
                "candidate": last["candidate"],
-               "candidate_scores": {n: c["best_score"] for n, c in choice["candidates"].items()} if choice else None},
+               "candidate_scores": {n: c["score"] for n, c in choice["candidates"].items()} if choice else None},
                "evaluation": evals,
                "synth_seconds": synth_s, "total_seconds": time.perf_counter() - t_start,
                "figures": [str(f.relative_to(out)) for f in figs]}
@@ -220,9 +220,9 @@ def run_demo(out: Path, seed: int = 0, progress: bool = True, train_steps: int =
           f"## Training: {trained_steps} steps in {train_s:.0f} s on the CPU", "",
           *(["The sensor is blind at the top, so the recipe trained two candidates of "
              f"{last['step']} steps each, without and with the top of the scan hidden from the input "
-             f"(`try_holdout_top`), and kept `{last['candidate']}`, the one whose chosen weights score better on "
-             "the frames kept out of training: "
-             + ", ".join(f"{n} {c['best_score']:.5f}" for n, c in choice["candidates"].items()) + ".", ""]
+             f"(`try_holdout_top`), and kept `{last['candidate']}`, the one whose weights reached the lower score "
+             "on the frames kept out of training: "
+             + ", ".join(f"{n} {c['score']:.5f}" for n, c in choice["candidates"].items()) + ".", ""]
             if choice else []),
           *([f"Evaluated: {weights} at step {chosen}, chosen by the photometric error of the last frames of each",
              "training sequence, which training never read (no gt read either).", ""] if chosen is not None else []),

@@ -693,7 +693,8 @@ class Trainer:
             sel = self.select
             lowest = sel.get("lowest_step", sel["best_step"])
             within = ("" if lowest == sel["best_step"] else
-                      f"; within {self.cfg.select_tolerance:g} standard errors of the lowest, "
+                      f"; within {self.cfg.select_tolerance:g} standard "
+                      f"error{'' if self.cfg.select_tolerance == 1 else 's'} of the lowest, "
                       f"{sel['lowest_score']:.5f} at step {lowest}")
             self._notice(f"best weights by the photometric error on the selection frames: step "
                          f"{sel['best_step']} of {self.step} (score {sel['best_score']:.5f}{within}), "
@@ -828,8 +829,9 @@ class Trainer:
         """Score the current weights once per step and keep them in ``best.pt`` (atomically, in the format of
         ``checkpoint.pt``) when they score lower than every earlier step, or, with ``select_tolerance`` k > 0, when
         their score is within k standard errors of the lowest so far: the mean of the per-sample differences
-        ``d_i = s_i - s_i^lowest`` is at most ``k std(d) / sqrt(n)`` (n samples scored by both). The latest such
-        weights are kept: where the score cannot tell snapshots apart, the later one has trained longer."""
+        ``d_i = s_i - s_i^lowest`` is at most ``k std(d) / sqrt(n_eff)`` (:func:`_within_tolerance`; ``n_eff``
+        discounts the correlation of neighbouring frames). The latest such weights are kept: where the score cannot
+        tell snapshots apart, the later one has trained longer."""
         if self.select is None or self.select["scored_step"] == self.step:
             return
         scores = self.select_scores() if self.rank == 0 else None
@@ -839,7 +841,8 @@ class Trainer:
         if keep:
             sel.update(lowest_score=score, lowest_step=self.step, lowest_scores=scores.tolist())
         elif scores is not None and self.cfg.select_tolerance > 0 and sel.get("lowest_scores") is not None:
-            keep = _within_tolerance(scores, np.asarray(sel["lowest_scores"]), self.cfg.select_tolerance)
+            keep = _within_tolerance(scores, np.asarray(sel["lowest_scores"]), self.cfg.select_tolerance,
+                                     np.asarray([k for k, _ in self.select_dataset.items]))
         if keep:
             sel.update(best_score=score, best_step=self.step, scored_step=self.step)
             data = _serialise(self.state())  # with ema_decay, load_model predicts with its "ema" entry
@@ -932,14 +935,26 @@ def _workers_ignore_interrupts(worker_id: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
-def _within_tolerance(scores: np.ndarray, lowest: np.ndarray, k: float) -> bool:
-    """Whether ``scores`` (N,) is within ``k`` paired standard errors of ``lowest`` (N,): with ``d`` the
-    differences over the samples both score (at least two), ``mean(d) <= k std(d, ddof=1) / sqrt(len(d))``."""
-    d = scores - lowest
-    d = d[np.isfinite(d)]
-    if d.size < 2:
+def _within_tolerance(scores: np.ndarray, lowest: np.ndarray, k: float, groups: np.ndarray | None = None) -> bool:
+    """Whether ``scores`` (N,) is within ``k`` standard errors of ``lowest`` (N,), paired over the samples.
+
+    With ``d`` the differences over the ``n`` samples both score (at least two): ``mean(d) <= k std(d, ddof=1) /
+    sqrt(n_eff)``. The samples are neighbouring frames of a video, whose differences are correlated, so ``n_eff =
+    n (1 - rho) / (1 + rho)`` (at least 1) with ``rho`` the lag-1 autocorrelation of ``d`` between neighbouring
+    samples of one sequence (``groups`` (N,): the sequence of each sample, in frame order; none: one sequence),
+    clipped at 0 from below: the effective sample size of an AR(1) series."""
+    d = np.asarray(scores, dtype=np.float64) - np.asarray(lowest, dtype=np.float64)
+    ok = np.isfinite(d)
+    n = int(ok.sum())
+    if n < 2:
         return False
-    return bool(d.mean() <= k * d.std(ddof=1) / math.sqrt(d.size))
+    x = np.where(ok, d - d[ok].mean(), 0.0)
+    g = np.zeros(d.size) if groups is None else np.asarray(groups)
+    pair = ok[1:] & ok[:-1] & (g[1:] == g[:-1])
+    var = float((x * x).sum())
+    rho = max(float((x[1:] * x[:-1])[pair].sum()) / var, 0.0) if var > 0 and pair.any() else 0.0
+    n_eff = max(n * (1 - rho) / (1 + rho), 1.0)
+    return bool(d[ok].mean() <= k * d[ok].std(ddof=1) / math.sqrt(n_eff))
 
 
 def _no_pose(seq: io.SequenceFolder, offsets) -> tuple[np.ndarray, np.ndarray]:
@@ -971,8 +986,9 @@ def candidate_configs(cfg: TrainConfig) -> list[tuple[str, TrainConfig]] | None:
     """The runs :func:`train` makes of ``cfg``: None for one run in ``cfg.out``; with ``try_holdout_top`` (and
     ``select_frames`` to choose by, no ``holdout_top`` of its own, and a sparse input blind at the top: an
     :func:`input_blind_top` of at least ``try_min_blind_top``) the :data:`CANDIDATES` as (name, config): ``cfg``
-    without a hold-out and ``cfg`` with ``holdout_top = try_holdout_top``, each in ``RUN/candidates/NAME`` with
-    half of ``time_limit``. A ``try_holdout_top`` that does not apply is said in one line on stderr.
+    without a hold-out and ``cfg`` with ``holdout_top = try_holdout_top`` and ``select_tolerance =
+    try_select_tolerance``, each in ``RUN/candidates/NAME`` with half of ``time_limit``. A ``try_holdout_top`` that
+    does not apply is said in one line on stderr.
 
     Hiding the top of the scan teaches the network to extrapolate above the top points, which a sensor blind at
     the top needs beyond its top beam; points that reach the top rows leave nothing above them to extrapolate to,
@@ -995,8 +1011,9 @@ def candidate_configs(cfg: TrainConfig) -> list[tuple[str, TrainConfig]] | None:
         return None
     half = None if cfg.time_limit is None else cfg.time_limit / len(CANDIDATES)
     base = dataclasses.replace(cfg, try_holdout_top=None, time_limit=half)
-    return [(name, dataclasses.replace(base, out=str(Path(cfg.out) / "candidates" / name), holdout_top=top))
-            for name, top in zip(CANDIDATES, (None, cfg.try_holdout_top))]
+    hidden = dict(holdout_top=cfg.try_holdout_top, select_tolerance=cfg.try_select_tolerance)
+    return [(name, dataclasses.replace(base, out=str(Path(cfg.out) / "candidates" / name), **kw))
+            for name, kw in zip(CANDIDATES, ({}, hidden))]
 
 
 def _copy_atomic(src: Path, dst: Path) -> None:
@@ -1006,9 +1023,11 @@ def _copy_atomic(src: Path, dst: Path) -> None:
 
 def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]], resume: bool,
                       resume_hint: str | None) -> dict:
-    """:func:`train` with candidates: each trained (or resumed) in turn, the one with the lowest best score kept.
+    """:func:`train` with candidates: each trained (or resumed) in turn, the one with the lowest score kept.
 
-    ``RUN/choice.json`` records each finished candidate (its best score and step, steps, last logged values) and,
+    A candidate's score is the lowest its weights reached on the selection frames; the weights it keeps
+    (``best.pt``) are those of its ``select_tolerance``. ``RUN/choice.json`` records each finished candidate (its
+    lowest score, the score and step of its kept weights, steps, last logged values) and,
     once all are, the chosen one, whose :data:`_WINNER_FILES` are then copied into ``RUN``. A candidate whose run
     has no selection frames (too little data) ends the choice: it is the one kept. An interrupt returns at once;
     ``resume`` continues the unfinished candidate and skips the finished ones, or, when the choice was made,
@@ -1032,7 +1051,7 @@ def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]
     finished = record.pop("chosen", None) is not None  # resuming a finished choice continues every candidate
     for k, (name, ccfg) in enumerate(candidates):
         if name in done and not finished:
-            if done[name]["best_score"] is None:  # it had nothing to choose by: it is the one kept
+            if done[name]["score"] is None:  # it had nothing to choose by: it is the one kept
                 break
             continue
         resumed = resume and (k == 0 or (Path(ccfg.out) / "checkpoint.pt").is_file())
@@ -1042,7 +1061,8 @@ def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]
         if trainer.interrupted:
             return {**last, "candidate": name}
         sel = trainer.select
-        done[name] = {"best_score": None if sel is None else sel["best_score"],
+        done[name] = {"score": None if sel is None else sel["lowest_score"],
+                      "best_score": None if sel is None else sel["best_score"],
                       "best_step": None if sel is None else sel["best_step"], "steps": trainer.step,
                       "last": {k2: v for k2, v in last.items() if isinstance(v, (int, float))}}
         if rank == 0:
@@ -1050,8 +1070,8 @@ def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]
                 tmp.write_text(json.dumps(record, indent=2))
         if sel is None:
             break
-    scored = {n: c for n, c in done.items() if c["best_score"] is not None}
-    chosen = min(scored, key=lambda n: scored[n]["best_score"]) if len(scored) == len(done) else list(done)[-1]
+    scored = {n: c for n, c in done.items() if c["score"] is not None}
+    chosen = min(scored, key=lambda n: scored[n]["score"]) if len(scored) == len(done) else list(done)[-1]
     if dist.is_initialized():  # the scores are rank 0's
         box = [chosen]
         dist.broadcast_object_list(box, src=0)
@@ -1066,8 +1086,8 @@ def _train_candidates(cfg: TrainConfig, candidates: list[tuple[str, TrainConfig]
         record["chosen"] = chosen
         with io.atomic_write(record_path) as tmp:
             tmp.write_text(json.dumps(record, indent=2))
-        scores = ", ".join(f"{n} {c['best_score']:.5f}" for n, c in scored.items())
-        print(f"kept the candidate {chosen}" + (f" (best scores on the selection frames: {scores})" if scores else "")
+        scores = ", ".join(f"{n} {c['score']:.5f}" for n, c in scored.items())
+        print(f"kept the candidate {chosen}" + (f" (lowest scores on the selection frames: {scores})" if scores else "")
               + f": its files are in {out}", file=sys.stderr, flush=True)
     if dist.is_initialized():
         dist.barrier()

@@ -83,7 +83,8 @@ def test_the_cpu_recipe_chooses_its_weights_and_the_cli_names_them(synthetic_roo
     from selfdeco_lite.train import kept_weights
 
     cfg = load_config(recipe="cpu", data=str(synthetic_rooms), out=str(tmp_path / "r"))
-    assert cfg.select_frames == 0.1 and cfg.ema_decay == 0.99
+    assert cfg.select_frames == 0.1 and cfg.ema_decay == 0.99 and cfg.select_tolerance == 0.0
+    assert cfg.try_select_tolerance == 1.0
     assert cfg.try_holdout_top == (0.0, 0.6) and cfg.try_min_blind_top == 0.1
     # 100 uniform points per frame reach the top rows: one run, said in one line
     uniform = tmp_path / "uniform"
@@ -154,6 +155,16 @@ def test_within_tolerance_is_the_paired_standard_error_of_the_differences():
     assert not train._within_tolerance(scores, lowest, 0.2 / se - 1e-6)
     assert train._within_tolerance(lowest - 0.5, lowest, 0.0)  # lower on every sample: within any tolerance
     assert not train._within_tolerance(scores[:1], lowest[:1], 1e9)  # one sample has no standard error
+    # differences correlated between neighbouring frames count as fewer samples: d = 0.1, 0.1, 0.1, 0.3, 0.3, 0.3
+    # (mean 0.2, std sqrt(0.012)) has a lag-1 autocorrelation of 0.03 / 0.06 = 0.5, so n_eff = 6 (0.5 / 1.5) = 2
+    d = np.array([0.1, 0.1, 0.1, 0.3, 0.3, 0.3])
+    k = 0.2 / (math.sqrt(0.012) / math.sqrt(2))
+    assert train._within_tolerance(d, np.zeros(6), k + 1e-6) and not train._within_tolerance(d, np.zeros(6), k - 1e-6)
+    # the same values as two sequences: only neighbours within one count, rho = 0.04 / 0.06, n_eff = 1.2
+    groups = np.array([0, 0, 0, 1, 1, 1])
+    k = 0.2 / (math.sqrt(0.012) / math.sqrt(1.2))
+    assert train._within_tolerance(d, np.zeros(6), k + 1e-6, groups)
+    assert not train._within_tolerance(d, np.zeros(6), k - 1e-6, groups)
 
 
 def test_a_tolerance_keeps_the_latest_weights_within_it(synthetic_rooms, tmp_path):
@@ -253,7 +264,8 @@ def test_try_holdout_top_makes_two_candidates_with_half_the_time_each(synthetic_
     assert plain.holdout_top is None and hidden.holdout_top == (0.0, 0.6)
     assert plain.time_limit == hidden.time_limit == 50.0 and plain.try_holdout_top is hidden.try_holdout_top is None
     assert [c.out for _, c in cands] == [str(tmp_path / "run" / "candidates" / n) for n in CANDIDATES]
-    assert plain == dataclasses.replace(hidden, holdout_top=None, out=plain.out)  # nothing else differs
+    assert plain.select_tolerance == 0.0 and hidden.select_tolerance == cfg.try_select_tolerance == 1.0
+    assert plain == dataclasses.replace(hidden, holdout_top=None, select_tolerance=0.0, out=plain.out)  # nothing else
     assert candidate_configs(dataclasses.replace(cfg, try_holdout_top=None)) is None
     assert capsys.readouterr().err == ""
     assert candidate_configs(dataclasses.replace(cfg, select_frames=0.0)) is None
@@ -301,8 +313,11 @@ def test_train_keeps_the_candidate_that_scores_better(synthetic_rooms, tmp_path)
     run = tmp_path / "run"
     last = train.train(make_cfg(synthetic_rooms, run, 3, try_holdout_top=(0.0, 0.9)))
     record = json.loads((run / "choice.json").read_text())
-    scores = {n: c["best_score"] for n, c in record["candidates"].items()}
+    scores = {n: c["score"] for n, c in record["candidates"].items()}
     assert sorted(scores) == sorted(train.CANDIDATES) and scores["holdout-top"] != scores["no-holdout-top"]
+    for n, c in record["candidates"].items():  # a candidate's score: the lowest its weights reached
+        assert c["score"] == pytest.approx(min(float(r["score"]) for r in read_rows(run / "candidates" / n /
+                                                                                  "select.csv")), rel=1e-9)
     chosen = min(scores, key=scores.get)
     assert record["chosen"] == last["candidate"] == chosen
     src = run / "candidates" / chosen
