@@ -72,6 +72,8 @@ RUNS: dict[str, dict] = {
     "holdout-top-offsets-1-3": {"holdout_top": (0.0, 0.6), "offsets": (-3, -1, 1, 3)},
     "no-try": {"try_holdout_top": None},
     "no-try-no-photo": {"try_holdout_top": None, "lambda_p": 0.0},
+    "lowest-score": {"try_select_tolerance": 0.0},
+    "lowest-score-no-photo": {"try_select_tolerance": 0.0, "lambda_p": 0.0},
     "last-weights": {"select_frames": 0.0, "ema_decay": None},
     "select": {"ema_decay": None},
     "ema": {"select_frames": 0.0},
