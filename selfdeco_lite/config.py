@@ -132,7 +132,7 @@ class TrainConfig:
                                                      "top (--try-min-blind-top), train two candidates one after "
                                                      "the other, without the hold-out and with --holdout-top LO HI, "
                                                      "each for half of --time-limit (all the steps without one), and "
-                                                     "keep the one whose chosen weights score better on the "
+                                                     "keep the one whose weights reached the lower score on the "
                                                      "selection frames (RUN/choice.json; RUN/candidates/ keeps "
                                                      "both); none: one run")
     try_select_tolerance: float = _f(1.0, "beyond the paper: with --try-holdout-top, the --select-tolerance of the "

@@ -691,7 +691,7 @@ class Trainer:
             self._plot()
         if self.select is not None and self.select["best_step"] is not None:
             sel = self.select
-            lowest = sel.get("lowest_step", sel["best_step"])
+            lowest = sel["lowest_step"]
             within = ("" if lowest == sel["best_step"] else
                       f"; within {self.cfg.select_tolerance:g} standard "
                       f"error{'' if self.cfg.select_tolerance == 1 else 's'} of the lowest, "
@@ -837,10 +837,10 @@ class Trainer:
         scores = self.select_scores() if self.rank == 0 else None
         score = float(np.nanmean(scores)) if scores is not None else math.nan
         sel = self.select
-        keep = score < sel.get("lowest_score", sel["best_score"])
+        keep = score < sel["lowest_score"]
         if keep:
             sel.update(lowest_score=score, lowest_step=self.step, lowest_scores=scores.tolist())
-        elif scores is not None and self.cfg.select_tolerance > 0 and sel.get("lowest_scores") is not None:
+        elif scores is not None and self.cfg.select_tolerance > 0 and sel["lowest_scores"] is not None:
             keep = _within_tolerance(scores, np.asarray(sel["lowest_scores"]), self.cfg.select_tolerance,
                                      np.asarray([k for k, _ in self.select_dataset.items]))
         if keep:
@@ -854,7 +854,7 @@ class Trainer:
         self.select["scored_step"] = self.step
         self._log("select.csv", {"step": self.step, "score": score, "best_step": self.select["best_step"],
                                  "best_score": self.select["best_score"],
-                                 "lowest_step": self.select.get("lowest_step", self.select["best_step"])})
+                                 "lowest_step": self.select["lowest_step"]})
         if self.world > 1:
             dist.barrier()
 
